@@ -1,0 +1,1 @@
+"""Benchmarks, by name. The tabletop is the embedded default."""

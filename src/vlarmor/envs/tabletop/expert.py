@@ -1,0 +1,142 @@
+"""A scripted expert with privileged state: pick, carry, place, one goal after another.
+
+Closed loop: every step it re-reads the simulator state and heads for the current waypoint, so
+optional action noise (for more varied demonstrations) is corrected as it goes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vlarmor.envs.tabletop import physics, scene
+from vlarmor.envs.tabletop.env import TabletopVecEnv
+
+APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(9)
+CLEAR_HEIGHT = 0.13  # carried objects' bottoms stay above the tallest object
+TOLERANCE = 0.004
+MAX_CLOSE_STEPS = 8
+
+
+class ScriptedExpert:
+    """Actions for every environment of a ``TabletopVecEnv``; ``reset(env_ids)`` after resets."""
+
+    def __init__(self, env: TabletopVecEnv, noise: float = 0.0, seed: int = 0) -> None:
+        if not noise >= 0.0:
+            raise ValueError(f"expert noise must be >= 0, got {noise!r}")
+        self.env = env
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+        self._cat = scene.catalogue_arrays()
+        n = env.num_envs
+        self.goal = np.zeros(n, np.int64)
+        self.phase = np.zeros(n, np.int64)
+        self.timer = np.zeros(n, np.int64)
+        self.place = np.zeros((n, 3))  # target centre x, y and support height of the goal
+
+    def reset(self, env_ids=None) -> None:
+        ids = range(self.env.num_envs) if env_ids is None else env_ids
+        for e in ids:
+            self.goal[e], self.phase[e], self.timer[e] = 0, APPROACH, 0
+
+    def act(self) -> np.ndarray:
+        s = self.env.state()
+        actions = np.zeros((self.env.num_envs, 4))
+        for e in range(self.env.num_envs):
+            actions[e] = self._act_one(e, s)
+        if self.noise > 0:
+            actions[:, :3] += self.rng.normal(0.0, self.noise, (self.env.num_envs, 3))
+        return np.clip(actions, -1.0, 1.0)
+
+    # ----------------------------------------------------------------------------------
+    def _act_one(self, e: int, s: dict) -> np.ndarray:
+        task = self.env.tasks[e]
+        grip = s["grip_pos"][e]
+        if self.goal[e] >= len(task.goals):
+            self.phase[e] = DONE
+        if self.phase[e] == DONE:
+            return np.array([0.0, 0.0, 0.0, -1.0])
+        pred, a, b = task.goals[self.goal[e]]
+        obj = s["obj_pos"][e, a]
+        cat = s["obj_cat"][e, a]
+        height = self._cat["half"][cat, 2]
+        held = s["held"][e] == a
+        phase = self.phase[e]
+        grip_cmd = 1.0 if phase in (CLOSE, LIFT, CARRY, LOWER) else -1.0
+        # where the fingertips sit relative to the object's base while holding it
+        grasp_dz = min(0.35 * height, 0.015)
+        target = grip.copy()
+        if phase == APPROACH:
+            target = np.array([obj[0], obj[1], obj[2] + grasp_dz + 0.08])
+        elif phase == DESCEND:
+            target = np.array([obj[0], obj[1], obj[2] + grasp_dz])
+        elif phase == CLOSE:
+            self.timer[e] += 1
+            if held:
+                self.phase[e] = LIFT
+                self.place[e] = self._place_target(e, s, pred, a, b)
+            elif self.timer[e] > MAX_CLOSE_STEPS:
+                self.phase[e], self.timer[e] = APPROACH, 0
+        elif phase in (LIFT, CARRY, LOWER):
+            if not held:  # dropped: start this goal again
+                self.phase[e] = APPROACH
+                return np.array([0.0, 0.0, 0.0, -1.0])
+            offset = obj[2] - grip[2]  # object base below the fingertips (negative)
+            carry_z = CLEAR_HEIGHT - offset
+            px, py, top = self.place[e]
+            if phase == LIFT:
+                target = np.array([grip[0], grip[1], carry_z])
+            elif phase == CARRY:
+                target = np.array([px, py, carry_z])
+            else:
+                target = np.array([px, py, top + 0.012 - offset])
+        elif phase == RELEASE:
+            self.phase[e], self.timer[e] = RETREAT, 0
+        elif phase == RETREAT:
+            self.timer[e] += 1
+            target = np.array([grip[0], grip[1], grip[2] + 0.05])
+            if self.timer[e] >= 3:
+                self.goal[e] += 1
+                self.phase[e], self.timer[e] = APPROACH, 0
+        if phase in (APPROACH, DESCEND, LIFT, CARRY, LOWER) and self.phase[e] == phase:
+            err = target - grip
+            tol = TOLERANCE if phase in (DESCEND, LOWER, CARRY) else 2 * TOLERANCE
+            if np.abs(err).max() < tol:
+                self.phase[e] = {APPROACH: DESCEND, DESCEND: CLOSE, LIFT: CARRY,
+                                 CARRY: LOWER, LOWER: RELEASE}[phase]
+                self.timer[e] = 0
+        delta = np.clip((target - grip) / scene.MAX_DELTA, -1.0, 1.0)
+        return np.array([delta[0], delta[1], delta[2], grip_cmd])
+
+    def _place_target(self, e: int, s: dict, pred: str, a: int, b) -> np.ndarray:
+        """Where to put object ``a``: a free spot on/in ``b`` or inside a region."""
+        pos, cats, rest = s["obj_pos"][e], s["obj_cat"][e], s["rest_on"][e]
+        others = [q for q in range(len(cats)) if cats[q] >= 0 and q != a]
+        if pred in ("on", "in"):
+            cb = cats[b]
+            container = bool(self._cat["flags"][cb] & scene.CONTAINER)
+            top = pos[b, 2] + (scene.CONTAINER_FLOOR if container else self._cat["half"][cb, 2])
+            reach = 0.0 if self._cat["half"][cb, 0] < 0.045 else 0.45 * self._cat["half"][cb, 0]
+            occupants = [q for q in others if rest[q] == b]
+            candidates = [pos[b, :2]] + [
+                pos[b, :2] + reach * np.array([np.cos(t), np.sin(t)])
+                for t in np.linspace(0, 2 * np.pi, 8, endpoint=False)
+            ]
+            spot = max(candidates, key=lambda c: _clearance(c, pos, occupants))
+            return np.array([spot[0], spot[1], top])
+        if pred == "at":
+            lo_x, hi_x, lo_y, hi_y = physics.REGIONS[b]
+            lo_y, hi_y = max(lo_y, -scene.LAYOUT_HALF_Y), min(hi_y, scene.LAYOUT_HALF_Y)
+            xs = np.linspace(lo_x + 0.04, hi_x - 0.04, 5)
+            ys = np.linspace(lo_y + 0.03, hi_y - 0.03, 7)
+            grid = [np.array([x, y]) for x in xs for y in ys]
+            spot = max(grid, key=lambda c: _clearance(c, pos, others))
+            return np.array([spot[0], spot[1], 0.0])
+        side = -1.0 if pred == "left_of" else 1.0
+        spot = pos[b, :2] + np.array([side * 0.1, 0.0])
+        return np.array([spot[0], spot[1], 0.0])
+
+
+def _clearance(point: np.ndarray, pos: np.ndarray, objects: list[int]) -> float:
+    if not objects:
+        return 1.0
+    return float(min(np.linalg.norm(point - pos[q, :2]) for q in objects))
