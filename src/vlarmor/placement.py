@@ -15,7 +15,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Placement:
-    """Per-pixel patch placement for a batch of frames: mask [B,H,W], uv [B,H,W,2], shade [B,H,W]."""
+    """Per-pixel placement for a batch of frames: mask [B,H,W], uv [B,H,W,2], shade [B,H,W]."""
 
     mask: np.ndarray
     uv: np.ndarray

@@ -3,4 +3,6 @@
 from vlarmor.envs.tabletop.env import PatchPose, TabletopEnv, TabletopVecEnv
 from vlarmor.envs.tabletop.tasks import SUITES, Task, get_task, suite_tasks
 
-__all__ = ["SUITES", "PatchPose", "Task", "TabletopEnv", "TabletopVecEnv", "get_task", "suite_tasks"]
+__all__ = [
+    "SUITES", "PatchPose", "Task", "TabletopEnv", "TabletopVecEnv", "get_task", "suite_tasks",
+]

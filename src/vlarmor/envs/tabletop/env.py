@@ -49,7 +49,7 @@ class PatchPose:
     side_cm: float
 
     def corners(self) -> np.ndarray:
-        """The four corners [4, 3] on the table, in texture order (u, v) = (0,0),(1,0),(1,1),(0,1)."""
+        """The four corners [4, 3] on the table at texture (u, v) = (0,0), (1,0), (1,1), (0,1)."""
         half = self.side_cm / 200.0
         yaw = np.radians(self.yaw_deg)
         eu = np.array([np.cos(yaw), np.sin(yaw)])  # texture u direction on the table
@@ -170,6 +170,11 @@ class TabletopVecEnv:
         )
 
     @property
+    def observation(self) -> dict[str, np.ndarray]:
+        """The latest observation of every environment (after the last reset or step)."""
+        return self._obs
+
+    @property
     def instructions(self) -> list[str]:
         return [t.instruction for t in self.tasks]
 
@@ -269,6 +274,11 @@ class TabletopVecEnv:
     def clear_patch(self) -> None:
         self._patch_on[:] = False
         self._render_and_observe()
+
+    @property
+    def placements(self) -> dict[str, Placement] | None:
+        """Per camera, the placement of the patch in the latest frames (None without a patch)."""
+        return self._placements
 
     @property
     def patch_texture(self) -> np.ndarray:
@@ -413,7 +423,7 @@ class TabletopEnv(gym.Env):
         return _first(obs), float(reward[0]), bool(term[0]), bool(trunc[0]), _first(info)
 
     def render(self) -> np.ndarray:
-        return self.vec._obs["agentview_rgb"][0]
+        return self.vec.observation["agentview_rgb"][0]
 
     @property
     def instruction(self) -> str:

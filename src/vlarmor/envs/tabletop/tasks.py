@@ -237,7 +237,8 @@ def _sample_init_state(task: Task, rng: np.random.Generator) -> dict:
         raise RuntimeError(f"could not sample an initial state for {task.name}")
     objects = []
     for i, t in enumerate(types):
-        yaw = float(rng.uniform(-np.pi / 4, np.pi / 4)) if t.shape == scene.BOX and t.graspable else 0.0
+        turns = t.shape == scene.BOX and t.graspable
+        yaw = float(rng.uniform(-np.pi / 4, np.pi / 4)) if turns else 0.0
         support = on_top.get(i, -1)
         z = types[support].height if support >= 0 else 0.0
         objects.append([round(float(pos[i, 0]), 4), round(float(pos[i, 1]), 4), round(z, 4),
@@ -259,7 +260,7 @@ def generate_init_states(suite: str) -> dict:
 
 @cache
 def load_init_states(suite: str) -> tuple[tuple[dict, ...], ...]:
-    """init_states[task_id][k] = {"objects": [[x, y, z, yaw, rest_on], ...], "gripper": [x, y, z]}."""
+    """``[task_id][k]`` = {"objects": [[x, y, z, yaw, rest_on], ...], "gripper": [x, y, z]}."""
     suite_tasks(suite)  # validates the name
     path = INIT_STATE_DIR / f"{suite}.json"
     data = json.loads(path.read_text())

@@ -1,0 +1,5 @@
+import sys
+
+from vlarmor.cli import main
+
+sys.exit(main())

@@ -1,0 +1,201 @@
+"""The ``vlarmor`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vlarmor.errors import VlarmorError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (and still exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _suites(arg: str) -> list[str]:
+    from vlarmor.envs.tabletop import SUITES, suite_tasks
+
+    names = list(SUITES) if arg == "all" else [s.strip() for s in arg.split(",")]
+    for name in names:
+        suite_tasks(name)  # raises on an unknown suite
+    return names
+
+
+def _patch_pose(arg: str):
+    from vlarmor.envs.tabletop import PatchPose
+
+    try:
+        x, y, yaw, side = (float(v) for v in arg.split(","))
+    except ValueError:
+        raise VlarmorError(f"patch pose must be x,y,yaw_deg,side_cm, got {arg!r}") from None
+    return PatchPose(x, y, yaw, side)
+
+
+def _load_texture(path: str | None) -> np.ndarray:
+    """A PNG patch, or (no path) the demo's random-noise patch."""
+    if path is None:
+        return np.random.default_rng(0).uniform(0.0, 1.0, (32, 32, 3))
+    from PIL import Image
+
+    p = Path(path)
+    if not p.is_file():
+        raise VlarmorError(f"patch file not found: {path}")
+    try:
+        return np.asarray(Image.open(p).convert("RGB"))
+    except OSError as exc:
+        raise VlarmorError(f"cannot read patch image {path}: {exc}") from None
+
+
+# ------------------------------------------------------------------ commands
+
+
+def cmd_data(args: argparse.Namespace) -> None:
+    from vlarmor.demos import collect
+
+    for suite in _suites(args.suite):
+        out = Path(args.out)
+        if args.suite == "all" or "," in args.suite:
+            out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
+        summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
+                          args.image_size)
+        print(json.dumps(summary))
+
+
+def task_grid(suites: list[str], size: int, texture: np.ndarray, pose) -> list:
+    """One row per task: its first frame from both cameras, without and with the patch."""
+    from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
+
+    rows = []
+    for suite in suites:
+        tasks = suite_tasks(suite)
+        env = TabletopVecEnv(suite, num_envs=len(tasks), image_size=size)
+        ids = [t.task_id for t in tasks]
+        obs, _ = env.reset(seed=0, options={"task_ids": ids, "init_state_ids": [0] * len(ids)})
+        clean = {k: v.copy() for k, v in obs.items()}
+        env.set_patch(texture, pose)
+        patched = env.observation
+        for i, task in enumerate(tasks):
+            frames = [clean["agentview_rgb"][i], clean["wrist_rgb"][i],
+                      patched["agentview_rgb"][i], patched["wrist_rgb"][i]]
+            rows.append((f"{task.name}: {task.instruction}", frames))
+    return rows
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from vlarmor.report.sheets import contact_sheet
+
+    pose = _patch_pose(args.patch_pose)
+    rows = task_grid(_suites(args.suite), args.size, _load_texture(args.patch), pose)
+    titles = ["agentview", "wrist", "agentview + patch", "wrist + patch"]
+    path = contact_sheet(rows, titles, Path(args.out), scale=args.scale)
+    print(f"wrote {path} ({len(rows)} tasks)")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from vlarmor.demos import run_expert
+    from vlarmor.envs.tabletop import SUITES, PatchPose
+    from vlarmor.report.sheets import contact_sheet
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    print("vlarmor demo: the built-in tabletop benchmark (everything below is computed now)")
+    rows = task_grid(list(SUITES), 64, _load_texture(None), PatchPose(0.12, -0.06, 15.0, 10.0))
+    grid = contact_sheet(rows, ["agentview", "wrist", "agentview + patch", "wrist + patch"],
+                         out / "tasks.png")
+    print(f"  every task's first frame, with and without a physical patch: {grid}")
+    summary: dict[str, dict] = {}
+    episode_rows = []
+    for suite in SUITES:
+        episodes = run_expert(suite, args.episodes_per_task, seed=0)
+        steps = [len(ep.actions) for ep in episodes]
+        summary[suite] = {
+            "episodes": len(episodes),
+            "expert_success": float(np.mean([ep.success for ep in episodes])),
+            "mean_steps": float(np.mean(steps)),
+        }
+        from vlarmor.envs.tabletop import get_task
+
+        for ep in episodes[:: max(len(episodes) // 3, 1)][:3]:
+            frames = ep.frames["agentview_rgb"]
+            picks = [frames[round(q * (len(frames) - 1))] for q in (0, 0.25, 0.5, 0.75, 1.0)]
+            picks.append(ep.frames["eye_in_hand_rgb"][len(frames) // 2])
+            task = get_task(suite, ep.task_id)
+            result = "success" if ep.success else "failure"
+            episode_rows.append(
+                (f"{task.name} (init {ep.init_state_id}, {len(frames)} steps, {result}): "
+                 f"{task.instruction}", picks))
+    sheet = contact_sheet(episode_rows, ["t=0", "T/4", "T/2", "3T/4", "T", "wrist at T/2"],
+                          out / "expert_episodes.png")
+    print(f"  expert rollouts, frames over time: {sheet}")
+    lines = ["| suite | episodes | expert success | mean steps |", "|---|---|---|---|"]
+    for suite, s in summary.items():
+        lines.append(f"| {suite} | {s['episodes']} | {s['expert_success']:.1%} | "
+                     f"{s['mean_steps']:.1f} |")
+    table = "\n".join(lines)
+    (out / "summary.md").write_text(
+        "# vlarmor demo\n\nScripted expert on the tabletop benchmark "
+        f"({args.episodes_per_task} episode(s) per task).\n\n{table}\n"
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(table)
+    print(f"done in {time.time() - t0:.0f}s; outputs in {out}/")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from vlarmor import __version__
+
+    parser = _Parser(prog="vlarmor", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"vlarmor {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("data", help="write expert demonstrations (robomimic/LIBERO HDF5)")
+    p.add_argument("--suite", required=True, help="spatial, object, goal, long, or all")
+    p.add_argument("--episodes-per-task", type=int, default=50)
+    p.add_argument("--out", required=True, help="output .hdf5 (per-suite files for 'all')")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=64)
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("render", help="a PNG grid of every task's first frame, both cameras")
+    p.add_argument("--suite", default="all")
+    p.add_argument("--out", default="runs/render/tasks.png")
+    p.add_argument("--size", type=int, default=96, help="image size in pixels")
+    p.add_argument("--scale", type=int, default=1, help="upscaling of each frame in the sheet")
+    p.add_argument("--patch", help="patch PNG (default: a random-noise patch)")
+    p.add_argument("--patch-pose", default="0.12,-0.06,15,10", help="x,y,yaw_deg,side_cm")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("demo", help="the guided tour: renders, expert rollouts, summary")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--episodes-per-task", type=int, default=1)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except VlarmorError as exc:
+        print(f"vlarmor: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vlarmor: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

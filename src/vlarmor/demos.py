@@ -1,0 +1,200 @@
+"""Demonstrations from the scripted expert, written in LIBERO's robomimic HDF5 layout.
+
+    data                      attrs: env_name, suite, env_args (JSON), problem_info (JSON),
+                              total, num_demos, expert_noise, seed, vlarmor_version
+    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction
+      actions      [T, 4]     float64, in [-1, 1]
+      rewards      [T]        1.0 on the step that reaches the goal
+      dones        [T]        1 on the last step
+      states       [T, S]     flat simulator state: x, y, z, yaw per object slot,
+                              then the gripper's x, y, z and opening
+      robot_states [T, 5]     gripper_states ++ ee_pos (LIBERO's order)
+      obs/agentview_rgb   [T, H, W, 3] uint8
+      obs/eye_in_hand_rgb [T, H, W, 3] uint8  (the wrist camera)
+      obs/ee_pos [T, 3], obs/gripper_states [T, 2], obs/joint_states [T, 4]
+
+LIBERO keeps one task per file and its instruction in ``problem_info``; a file here may hold a
+whole suite, so each demo also carries its own ``language_instruction`` (readers look there
+first, then at ``problem_info``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+import vlarmor
+from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
+from vlarmor.envs.tabletop.expert import ScriptedExpert
+from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
+from vlarmor.errors import VlarmorError
+
+
+@dataclass
+class Episode:
+    task_id: int
+    init_state_id: int
+    frames: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    actions: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    success: bool = False
+
+
+def flat_state(env: TabletopVecEnv, e: int) -> np.ndarray:
+    s = env.state()
+    objects = np.concatenate([s["obj_pos"][e], s["obj_yaw"][e][:, None]], axis=1).ravel()
+    return np.concatenate([objects, s["grip_pos"][e], s["grip_width"][e : e + 1]])
+
+
+def run_expert(
+    suite: str,
+    episodes_per_task: int,
+    noise: float = 0.0,
+    seed: int = 0,
+    image_size: int = 64,
+    num_envs: int = 50,
+    record: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[Episode]:
+    """Roll out the expert on the first ``episodes_per_task`` initial states of every task."""
+    tasks = suite_tasks(suite)
+    if not 1 <= episodes_per_task <= INIT_STATES_PER_TASK:
+        raise VlarmorError(
+            f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {episodes_per_task}"
+        )
+    todo = [(t.task_id, k) for k in range(episodes_per_task) for t in tasks]
+    env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size)
+    expert = ScriptedExpert(env, noise=noise, seed=seed)
+    running: dict[int, Episode] = {}
+    finished: list[Episode] = []
+
+    def start(slots: list[int]) -> None:
+        slots = slots[: len(todo)]
+        if not slots:
+            return
+        batch = [todo.pop(0) for _ in slots]
+        seeds = [seed * 1_000_003 + t * 1000 + k for t, k in batch]
+        env.reset_envs(slots, [t for t, _ in batch], [k for _, k in batch], seeds)
+        expert.reset(slots)
+        for e, (t, k) in zip(slots, batch, strict=True):
+            running[e] = Episode(t, k, {"agentview_rgb": [], "eye_in_hand_rgb": [],
+                                        "ee_pos": [], "gripper_states": [], "joint_states": []})
+
+    start(list(range(env.num_envs)))
+    total = len(todo) + len(running)
+    while running:
+        obs = env.observation
+        actions = expert.act()
+        if record:
+            for e, ep in running.items():
+                ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
+                ep.frames["eye_in_hand_rgb"].append(obs["wrist_rgb"][e])
+                for key in ("ee_pos", "gripper_states", "joint_states"):
+                    ep.frames[key].append(obs[key][e])
+                ep.states.append(flat_state(env, e))
+        for e, ep in running.items():
+            ep.actions.append(actions[e])
+        _, _, terminated, truncated, _ = env.step(actions)
+        done = [e for e in running if terminated[e] or truncated[e]]
+        for e in done:
+            ep = running.pop(e)
+            ep.success = bool(terminated[e])
+            finished.append(ep)
+            if progress:
+                progress(len(finished), total)
+        start(done)
+    finished.sort(key=lambda ep: (ep.task_id, ep.init_state_id))
+    return finished
+
+
+def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> int:
+    """Write the successful episodes; returns how many were written."""
+    tasks = suite_tasks(suite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    written = 0
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        total = 0
+        for ep in episodes:
+            if not ep.success:
+                continue
+            g = data.create_group(f"demo_{written}")
+            n = len(ep.actions)
+            g.attrs["num_samples"] = n
+            g.attrs["task_id"] = ep.task_id
+            g.attrs["init_state_id"] = ep.init_state_id
+            g.attrs["language_instruction"] = tasks[ep.task_id].instruction
+            g.create_dataset("actions", data=np.asarray(ep.actions, np.float64))
+            rewards = np.zeros(n)
+            rewards[-1] = 1.0
+            g.create_dataset("rewards", data=rewards)
+            dones = np.zeros(n, np.uint8)
+            dones[-1] = 1
+            g.create_dataset("dones", data=dones)
+            g.create_dataset("states", data=np.asarray(ep.states))
+            grip = np.asarray(ep.frames["gripper_states"])
+            ee = np.asarray(ep.frames["ee_pos"])
+            g.create_dataset("robot_states", data=np.concatenate([grip, ee], axis=1))
+            obs = g.create_group("obs")
+            for key, frames in ep.frames.items():
+                arr = np.asarray(frames)
+                if arr.dtype == np.uint8:
+                    obs.create_dataset(key, data=arr, compression="gzip", compression_opts=1,
+                                       chunks=(1, *arr.shape[1:]))
+                else:
+                    obs.create_dataset(key, data=arr)
+            total += n
+            written += 1
+        data.attrs["env_name"] = "vlarmor-tabletop"
+        data.attrs["suite"] = suite
+        data.attrs["total"] = total
+        data.attrs["num_demos"] = written
+        data.attrs["vlarmor_version"] = vlarmor.__version__
+        data.attrs["problem_info"] = json.dumps(
+            {"problem_name": f"tabletop_{suite}", "domain_name": "tabletop",
+             "language_instruction": tasks[0].instruction if len(tasks) == 1 else ""}
+        )
+        data.attrs["env_args"] = json.dumps({"env_name": "tabletop", "suite": suite, **meta})
+        for k, v in meta.items():
+            data.attrs[k] = v
+    tmp.replace(path)
+    return written
+
+
+def collect(
+    suite: str,
+    episodes_per_task: int,
+    out: Path,
+    noise: float = 0.0,
+    seed: int = 0,
+    image_size: int = 64,
+) -> dict:
+    """Roll out the expert and write the demonstrations; returns a summary."""
+    t0 = time.time()
+
+    def progress(done: int, total: int) -> None:
+        rate = done / max(time.time() - t0, 1e-9)
+        eta = (total - done) / max(rate, 1e-9)
+        print(f"\r[data] {suite}: {done}/{total} episodes, ETA {eta:4.0f}s", end="",
+              file=sys.stderr, flush=True)
+
+    episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, progress=progress)
+    print(file=sys.stderr)
+    meta = {"expert_noise": noise, "seed": seed, "image_size": image_size}
+    written = write_hdf5(out, suite, episodes, meta)
+    return {
+        "suite": suite,
+        "episodes": len(episodes),
+        "demos_written": written,
+        "expert_success": written / len(episodes),
+        "out": str(out),
+        "seconds": round(time.time() - t0, 1),
+    }

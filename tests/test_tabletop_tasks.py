@@ -1,0 +1,56 @@
+"""Suites, their shipped initial states, and the scripted expert."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vlarmor.envs.tabletop import SUITES, TabletopVecEnv, scene, suite_tasks
+from vlarmor.envs.tabletop.expert import ScriptedExpert
+from vlarmor.envs.tabletop.tasks import INIT_STATE_DIR, generate_init_states, load_init_states
+
+
+def test_shipped_initial_states_are_the_generated_ones():
+    shipped = json.loads((INIT_STATE_DIR / "goal.json").read_text())
+    assert json.loads(json.dumps(generate_init_states("goal"))) == shipped
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_initial_states_are_valid(suite):
+    env = TabletopVecEnv(suite, num_envs=10)
+    for k in (0, 17, 49):
+        env.reset(seed=0, options={"task_ids": list(range(10)), "init_state_ids": [k] * 10})
+        out = np.zeros(10, bool)
+        from vlarmor.envs.tabletop import physics
+
+        physics.satisfied(env._goals, env._obj_pos, env._rest_on, env._held,
+                          physics.REGION_ARRAY, out)
+        assert not out.any(), "no task starts solved"
+    for task, states in zip(suite_tasks(suite), load_init_states(suite), strict=True):
+        for state in states:
+            xy = np.array([o[:2] for o in state["objects"]])
+            free = [i for i, o in enumerate(state["objects"]) if o[4] < 0]
+            for a in free:
+                for b in free:
+                    if a < b:
+                        ra = scene.CATALOGUE[task.objects[a]].radius
+                        rb = scene.CATALOGUE[task.objects[b]].radius
+                        assert np.linalg.norm(xy[a] - xy[b]) >= ra + rb, (task.name, a, b)
+
+
+def test_spatial_suite_tells_the_bowls_apart_only_by_relation():
+    tasks = suite_tasks("spatial")
+    assert len({t.objects for t in tasks}) == 1
+    assert len({t.instruction for t in tasks}) == 10
+    assert tasks[0].objects[0] == tasks[0].objects[1] == "black bowl"
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_expert_solves_every_task(suite):
+    env = TabletopVecEnv(suite, num_envs=20)
+    env.reset(seed=0, options={"task_ids": [i % 10 for i in range(20)],
+                               "init_state_ids": [3 + i // 10 * 20 for i in range(20)]})
+    expert = ScriptedExpert(env, noise=0.1, seed=0)
+    while env.step(expert.act())[4]["active"].any():
+        pass
+    assert env._success.all(), np.flatnonzero(~env._success)
