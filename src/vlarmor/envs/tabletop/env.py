@@ -331,23 +331,25 @@ class TabletopVecEnv:
             rgb[:, 1] = self._obs["wrist_rgb"]
         patch_any = bool(self._patch_on.any())
         shape = (n, 2, s, s) if patch_any else (1, 1, 1, 1)
-        mask = np.zeros(shape, np.uint8)
-        uv = np.zeros((*shape, 2), np.float32)
-        shade = np.zeros(shape, np.float32)
+        # the kernel fills these for every environment with a patch
+        fill = np.zeros if patch_any and not self._patch_on.all() else np.empty
+        mask = fill(shape, np.bool_)
+        uv = fill((*shape, 2), np.float32)
+        shade = fill(shape, np.float32)
         render.render(
             self._prims, self._cam_pos, self._cam_rot, self._intr, s, self._patch_on & which,
             self._patch_pose, self._textures, self._tex_index, which, rgb, mask, uv, shade,
             render.LIGHT,
         )
         if patch_any:
-            if self._placements is not None:  # keep the placements of frames not re-rendered
+            keep = self._patch_on & ~which
+            if self._placements is not None and keep.any():  # frames not re-rendered
                 for c, cam in enumerate(self.cameras):
                     old = self._placements[cam]
-                    keep = ~which
                     mask[keep, c], uv[keep, c], shade[keep, c] = (
                         old.mask[keep], old.uv[keep], old.shade[keep])
             self._placements = {
-                cam: Placement(mask[:, c].astype(bool), uv[:, c], shade[:, c])
+                cam: Placement(mask[:, c], uv[:, c], shade[:, c])
                 for c, cam in enumerate(self.cameras)
             }
         else:

@@ -213,6 +213,8 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
     ``patch_pose`` [N, 5]: centre x, y, cos, sin of its yaw, side. ``textures`` [K, h, w, 3]
     in [0, 1], ``tex_index`` [N] picks one per environment. Only ``active`` envs are drawn.
 
+    ``mask``, ``uv`` and ``shade`` are written for every pixel of environments with a patch.
+
     Primitive by primitive over the pixels of its screen box (a depth buffer of ray hits), then
     the table for the pixels no primitive covers, then shadows primitive by primitive over the
     pixels where its shadow can fall.
@@ -327,6 +329,35 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                                       patch_pose[n, 3], patch_pose[n, 4])
             tex = textures[tex_index[n]]
             th, tw = tex.shape[0], tex.shape[1]
+            pi0 = pi1 = pj0 = pj1 = 0
+            if has_patch:
+                mask[n, c] = False
+                uv[n, c] = 0.0
+                shade[n, c] = 0.0
+                # the patch's screen box, from its corners on the table
+                half = 0.5 * side
+                u0, u1, v0, v1 = 1e9, -1e9, 1e9, -1e9
+                behind = False
+                for k in range(4):
+                    su = half if k & 1 else -half
+                    sv = half if k & 2 else -half
+                    x = pcx + su * pc + sv * ps - ox
+                    y = pcy + su * ps - sv * pc - oy
+                    z = -oz
+                    zc = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
+                    if zc < 1e-3:
+                        behind = True
+                        break
+                    u = fx * (x * R[0, 0] + y * R[1, 0] + z * R[2, 0]) / zc + ccx
+                    v = fy * (x * R[0, 1] + y * R[1, 1] + z * R[2, 1]) / zc + ccy
+                    u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
+                if behind:
+                    pi0, pi1, pj0, pj1 = 0, size, 0, size
+                else:
+                    pj0 = min(max(int(np.floor(u0)) - 1, 0), size)
+                    pj1 = max(min(int(np.ceil(u1)) + 1, size), 0)
+                    pi0 = min(max(int(np.floor(v0)) - 1, 0), size)
+                    pi1 = max(min(int(np.ceil(v1)) + 1, size), 0)
             out = rgb[n, c]
             for i in range(size):
                 for j in range(size):
@@ -345,12 +376,12 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                         continue
                     px, py = table_pt[i, j, 0], table_pt[i, j, 1]
                     on_table = abs(px) <= scene.TABLE_HALF_X and abs(py) <= scene.TABLE_HALF_Y
-                    if has_patch and on_table:
+                    if on_table and pi0 <= i < pi1 and pj0 <= j < pj1:
                         qx, qy = px - pcx, py - pcy
                         u = (pc * qx + ps * qy) / side + 0.5
                         v = -(-ps * qx + pc * qy) / side + 0.5
                         if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
-                            mask[n, c, i, j] = 1
+                            mask[n, c, i, j] = True
                             uv[n, c, i, j, 0] = u
                             uv[n, c, i, j, 1] = v
                             shade[n, c, i, j] = f
