@@ -95,7 +95,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 
     pose = _patch_pose(args.patch_pose)
     rows = task_grid(_suites(args.suite), args.size, _load_texture(args.patch), pose)
-    titles = ["agentview", "wrist", "agentview + patch", "wrist + patch"]
+    titles = ["agentview", "wrist", "+ patch", "+ patch"]
     path = contact_sheet(rows, titles, Path(args.out), scale=args.scale)
     print(f"wrote {path} ({len(rows)} tasks)")
 
@@ -110,8 +110,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     t0 = time.time()
     print("vlarmor demo: the built-in tabletop benchmark (everything below is computed now)")
     rows = task_grid(list(SUITES), 64, _load_texture(None), PatchPose(0.12, -0.06, 15.0, 10.0))
-    grid = contact_sheet(rows, ["agentview", "wrist", "agentview + patch", "wrist + patch"],
-                         out / "tasks.png")
+    grid = contact_sheet(rows, ["agentview", "wrist", "+ patch", "+ patch"], out / "tasks.png")
     print(f"  every task's first frame, with and without a physical patch: {grid}")
     summary: dict[str, dict] = {}
     episode_rows = []

@@ -22,7 +22,6 @@ def contact_sheet(
     column_titles: list[str],
     path: Path,
     scale: int = 2,
-    wrap: int = 70,
 ) -> Path:
     """One row per caption, each with its frames left to right, a title above each column."""
     if not rows:
@@ -32,9 +31,10 @@ def contact_sheet(
     n_cols = max(len(frames) for _, frames in rows)
     font = _font()
     line_h = 12
-    captions = [textwrap.wrap(text, wrap) or [""] for text, _ in rows]
-    title_h = line_h + GAP
     width = n_cols * (cell_w + GAP) + GAP
+    chars = max(12, int((width - 2 * GAP) / max(font.getlength("x"), 1.0)))
+    captions = [textwrap.wrap(text, chars) or [""] for text, _ in rows]
+    title_h = line_h + GAP
     height = title_h + sum(len(c) * line_h + cell_h + 2 * GAP for c in captions) + GAP
     sheet = Image.new("RGB", (width, height), BACKGROUND)
     draw = ImageDraw.Draw(sheet)
