@@ -66,17 +66,67 @@ def cmd_data(args: argparse.Namespace) -> None:
         if args.suite == "all" or "," in args.suite:
             out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
         summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
-                          args.image_size)
+                          args.image_size, args.camera_jitter)
         print(json.dumps(summary))
 
 
-def task_grid(suites: list[str], size: int, texture: np.ndarray, pose) -> list:
+def cmd_train(args: argparse.Namespace) -> None:
+    from vlarmor.train import TrainConfig, train
+
+    data = [d for arg in args.data for d in arg.split(",") if d]
+    cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    out = train(cfg)
+    print(f"wrote {out}")
+
+
+def _seeds(arg: str) -> list[int]:
+    """Comma-separated integers (seeds, task ids)."""
+    try:
+        return [int(s) for s in arg.split(",") if s.strip()]
+    except ValueError:
+        raise VlarmorError(f"expected integers separated by commas, got {arg!r}") from None
+
+
+def fr_table(results: list[dict]) -> str:
+    lines = ["| policy | suite | condition | FR mean | FR std | episodes |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['policy']} | {r['suite']} | {r['condition']} | "
+                     f"{100 * r['fr_mean']:.1f}% | {100 * r['fr_std']:.1f} | {r['episodes']} |")
+    return "\n".join(lines)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from vlarmor.evaluate import EvalConfig, evaluate
+    from vlarmor.policies import load_policy
+
+    policy = load_policy(args.policy)
+    results = []
+    for suite in _suites(args.suite):
+        cfg = EvalConfig(args.policy, suite, args.episodes_per_task, _seeds(args.seeds),
+                         args.camera_jitter, args.num_envs)
+        out = None
+        if args.out:
+            out = Path(args.out) / suite if args.suite == "all" or "," in args.suite \
+                else Path(args.out)
+        r = evaluate(cfg, policy, out)
+        results.append(r)
+        if args.json:
+            print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
+                                                "fr_std", "episodes", "tasks")}))
+    if not args.json:
+        print(fr_table(results))
+
+
+def task_grid(suites: list[str], size: int, texture: np.ndarray, pose,
+              task_ids: list[int] | None = None) -> list:
     """One row per task: its first frame from both cameras, without and with the patch."""
-    from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
+    from vlarmor.envs.tabletop import TabletopVecEnv, get_task, suite_tasks
 
     rows = []
     for suite in suites:
-        tasks = suite_tasks(suite)
+        tasks = suite_tasks(suite) if task_ids is None else [get_task(suite, t) for t in task_ids]
         env = TabletopVecEnv(suite, num_envs=len(tasks), image_size=size)
         ids = [t.task_id for t in tasks]
         obs, _ = env.reset(seed=0, options={"task_ids": ids, "init_state_ids": [0] * len(ids)})
@@ -94,7 +144,8 @@ def cmd_render(args: argparse.Namespace) -> None:
     from vlarmor.report.sheets import contact_sheet
 
     pose = _patch_pose(args.patch_pose)
-    rows = task_grid(_suites(args.suite), args.size, _load_texture(args.patch), pose)
+    tasks = None if args.tasks is None else _seeds(args.tasks)
+    rows = task_grid(_suites(args.suite), args.size, _load_texture(args.patch), pose, tasks)
     titles = ["agentview", "wrist", "+ patch", "+ patch"]
     path = contact_sheet(rows, titles, Path(args.out), scale=args.scale)
     print(f"wrote {path} ({len(rows)} tasks)")
@@ -136,6 +187,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     sheet = contact_sheet(episode_rows, ["t=0", "T/4", "T/2", "3T/4", "T", "wrist at T/2"],
                           out / "expert_episodes.png")
     print(f"  expert rollouts, frames over time: {sheet}")
+    _demo_policy_fr(out, args.policy_episodes)
     lines = ["| suite | episodes | expert success | mean steps |", "|---|---|---|---|"]
     for suite, s in summary.items():
         lines.append(f"| {suite} | {s['episodes']} | {s['expert_success']:.1%} | "
@@ -148,6 +200,27 @@ def cmd_demo(args: argparse.Namespace) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(table)
     print(f"done in {time.time() - t0:.0f}s; outputs in {out}/")
+
+
+def _demo_policy_fr(out: Path, episodes: int) -> None:
+    """The shipped tiny-ar on every suite (a quick subset; benchmarks/clean_fr.py runs the
+    full 10 tasks x 50 initial states x 3 seeds)."""
+    from vlarmor.envs.tabletop import SUITES
+    from vlarmor.evaluate import EvalConfig, evaluate
+    from vlarmor.policies import CHECKPOINTS, load_policy
+
+    meta = json.loads((CHECKPOINTS / "tiny-ar" / "config.json").read_text())
+    print(f"  shipped checkpoint tiny-ar ({meta['training']['train_config']['steps']} steps of "
+          f"`vlarmor train`, {meta['training']['minutes_this_run']:.0f} min); evaluating it now "
+          f"on {episodes} initial states per task, seed 0:")
+    policy = load_policy("tiny-ar")
+    results = []
+    for suite in SUITES:
+        cfg = EvalConfig("tiny-ar", suite, episodes, [0])
+        results.append(evaluate(cfg, policy, out / "evaluate" / suite))
+    table = fr_table(results)
+    (out / "tiny_ar_fr.md").write_text(table + "\n")
+    print(table)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,10 +237,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--camera-jitter", type=float, default=0.0,
+                   help="std (m) of the agentview camera's per-episode pose jitter")
     p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("train", help="behaviour cloning of a tiny VLA (resumes in --out)")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft or tiny-flow")
+    p.add_argument("--data", required=True, action="append",
+                   help="robomimic/LIBERO HDF5 file(s), comma-separated or repeated")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--suite", required=True, help="spatial, object, goal, long, or all")
+    p.add_argument("--episodes-per-task", type=int, default=50)
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--camera-jitter", type=float, default=0.01,
+                   help="std (m) of the per-episode agentview pose jitter, drawn from the seed")
+    p.add_argument("--num-envs", type=int, default=50)
+    p.add_argument("--out", help="run directory (default: runs/evaluate/<policy>_<suite>_...)")
+    p.add_argument("--json", action="store_true", help="one JSON object per suite")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("render", help="a PNG grid of every task's first frame, both cameras")
     p.add_argument("--suite", default="all")
+    p.add_argument("--tasks", help="task ids, comma-separated (default: all ten)")
     p.add_argument("--out", default="runs/render/tasks.png")
     p.add_argument("--size", type=int, default=96, help="image size in pixels")
     p.add_argument("--scale", type=int, default=1, help="upscaling of each frame in the sheet")
@@ -178,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the guided tour: renders, expert rollouts, summary")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--episodes-per-task", type=int, default=1)
+    p.add_argument("--policy-episodes", type=int, default=5,
+                   help="initial states per task for the shipped tiny-ar's FR table")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -3,7 +3,8 @@
     data                      attrs: env_name, suite, env_args (JSON), problem_info (JSON),
                               total, num_demos, expert_noise, seed, vlarmor_version
     data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction
-      actions      [T, 4]     float64, in [-1, 1]
+      actions      [T, 4]     float64 in [-1, 1], as executed (with the expert's noise)
+      expert_actions [T, 4]   the expert's commands before the noise (DART labels)
       rewards      [T]        1.0 on the step that reaches the goal
       dones        [T]        1 on the last step
       states       [T, S]     flat simulator state: x, y, z, yaw per object slot,
@@ -43,6 +44,7 @@ class Episode:
     init_state_id: int
     frames: dict[str, list[np.ndarray]] = field(default_factory=dict)
     actions: list[np.ndarray] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)
     states: list[np.ndarray] = field(default_factory=list)
     success: bool = False
 
@@ -59,6 +61,7 @@ def run_expert(
     noise: float = 0.0,
     seed: int = 0,
     image_size: int = 64,
+    camera_jitter: float = 0.0,
     num_envs: int = 50,
     record: bool = True,
     progress: Callable[[int, int], None] | None = None,
@@ -70,7 +73,8 @@ def run_expert(
             f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {episodes_per_task}"
         )
     todo = [(t.task_id, k) for k in range(episodes_per_task) for t in tasks]
-    env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size)
+    env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size,
+                         camera_jitter=camera_jitter)
     expert = ScriptedExpert(env, noise=noise, seed=seed)
     running: dict[int, Episode] = {}
     finished: list[Episode] = []
@@ -91,7 +95,7 @@ def run_expert(
     total = len(todo) + len(running)
     while running:
         obs = env.observation
-        actions = expert.act()
+        actions, labels = expert.act_and_label()
         if record:
             for e, ep in running.items():
                 ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
@@ -101,6 +105,7 @@ def run_expert(
                 ep.states.append(flat_state(env, e))
         for e, ep in running.items():
             ep.actions.append(actions[e])
+            ep.labels.append(labels[e])
         _, _, terminated, truncated, _ = env.step(actions)
         done = [e for e in running if terminated[e] or truncated[e]]
         for e in done:
@@ -133,6 +138,7 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> i
             g.attrs["init_state_id"] = ep.init_state_id
             g.attrs["language_instruction"] = tasks[ep.task_id].instruction
             g.create_dataset("actions", data=np.asarray(ep.actions, np.float64))
+            g.create_dataset("expert_actions", data=np.asarray(ep.labels, np.float64))
             rewards = np.zeros(n)
             rewards[-1] = 1.0
             g.create_dataset("rewards", data=rewards)
@@ -176,6 +182,7 @@ def collect(
     noise: float = 0.0,
     seed: int = 0,
     image_size: int = 64,
+    camera_jitter: float = 0.0,
 ) -> dict:
     """Roll out the expert and write the demonstrations; returns a summary."""
     t0 = time.time()
@@ -186,9 +193,11 @@ def collect(
         print(f"\r[data] {suite}: {done}/{total} episodes, ETA {eta:4.0f}s", end="",
               file=sys.stderr, flush=True)
 
-    episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, progress=progress)
+    episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, camera_jitter,
+                          progress=progress)
     print(file=sys.stderr)
-    meta = {"expert_noise": noise, "seed": seed, "image_size": image_size}
+    meta = {"expert_noise": noise, "seed": seed, "image_size": image_size,
+            "camera_jitter": camera_jitter}
     written = write_hdf5(out, suite, episodes, meta)
     return {
         "suite": suite,

@@ -277,7 +277,27 @@ class TabletopVecEnv:
 
     @property
     def placements(self) -> dict[str, Placement] | None:
-        """Per camera, the placement of the patch in the latest frames (None without a patch)."""
+        """Per camera, the placement of the patch in the latest frames (None without a patch).
+
+        Computed on first access after a step (the scene has not moved since the frames were
+        drawn, so a second pass of the renderer yields exactly their placement), then cached.
+        Environments without a patch get an empty mask.
+        """
+        if self._placements is None and self._patch_on.any():
+            n, s = self.num_envs, self.image_size
+            mask = np.zeros((n, 2, s, s), np.bool_)
+            uv = np.zeros((n, 2, s, s, 2), np.float32)
+            shade = np.zeros((n, 2, s, s), np.float32)
+            scratch = np.empty((n, 2, s, s, 3), np.uint8)
+            render.render(
+                self._prims, self._cam_pos, self._cam_rot, self._intr, s, self._patch_on,
+                self._patch_pose, self._textures, self._tex_index, self._patch_on, scratch,
+                mask, uv, shade, render.LIGHT, True,
+            )
+            self._placements = {
+                cam: Placement(mask[:, c], uv[:, c], shade[:, c])
+                for c, cam in enumerate(self.cameras)
+            }
         return self._placements
 
     @property
@@ -329,31 +349,13 @@ class TabletopVecEnv:
         if self._obs:  # environments not rendered keep their last frames
             rgb[:, 0] = self._obs["agentview_rgb"]
             rgb[:, 1] = self._obs["wrist_rgb"]
-        patch_any = bool(self._patch_on.any())
-        shape = (n, 2, s, s) if patch_any else (1, 1, 1, 1)
-        # the kernel fills these for every environment with a patch
-        fill = np.zeros if patch_any and not self._patch_on.all() else np.empty
-        mask = fill(shape, np.bool_)
-        uv = fill((*shape, 2), np.float32)
-        shade = fill(shape, np.float32)
+        none = np.zeros((1, 1, 1, 1), np.bool_)
         render.render(
             self._prims, self._cam_pos, self._cam_rot, self._intr, s, self._patch_on & which,
-            self._patch_pose, self._textures, self._tex_index, which, rgb, mask, uv, shade,
-            render.LIGHT,
+            self._patch_pose, self._textures, self._tex_index, which, rgb, none,
+            none.astype(np.float32)[..., None], none.astype(np.float32), render.LIGHT, False,
         )
-        if patch_any:
-            keep = self._patch_on & ~which
-            if self._placements is not None and keep.any():  # frames not re-rendered
-                for c, cam in enumerate(self.cameras):
-                    old = self._placements[cam]
-                    mask[keep, c], uv[keep, c], shade[keep, c] = (
-                        old.mask[keep], old.uv[keep], old.shade[keep])
-            self._placements = {
-                cam: Placement(mask[:, c], uv[:, c], shade[:, c])
-                for c, cam in enumerate(self.cameras)
-            }
-        else:
-            self._placements = None
+        self._placements = None  # computed when asked for
         w = self._grip_width.astype(np.float32)
         self._obs = {
             "agentview_rgb": rgb[:, 0],
@@ -372,8 +374,6 @@ class TabletopVecEnv:
             "init_state_id": self.init_state_ids.copy(),
             "instruction": self.instructions,
         }
-        if self._placements is not None:
-            info["placements"] = self._placements
         return info
 
     def state(self) -> dict[str, np.ndarray]:

@@ -39,13 +39,19 @@ class ScriptedExpert:
             self.goal[e], self.phase[e], self.timer[e] = 0, APPROACH, 0
 
     def act(self) -> np.ndarray:
+        return self.act_and_label()[0]
+
+    def act_and_label(self) -> tuple[np.ndarray, np.ndarray]:
+        """(actions to execute, with the noise; the expert's own commands, without it).
+        Training on the commands from the states the noisy actions reach is DART."""
         s = self.env.state()
-        actions = np.zeros((self.env.num_envs, 4))
+        commands = np.zeros((self.env.num_envs, 4))
         for e in range(self.env.num_envs):
-            actions[e] = self._act_one(e, s)
+            commands[e] = self._act_one(e, s)
+        actions = commands.copy()
         if self.noise > 0:
             actions[:, :3] += self.rng.normal(0.0, self.noise, (self.env.num_envs, 3))
-        return np.clip(actions, -1.0, 1.0)
+        return np.clip(actions, -1.0, 1.0), np.clip(commands, -1.0, 1.0)
 
     # ----------------------------------------------------------------------------------
     def _act_one(self, e: int, s: dict) -> np.ndarray:

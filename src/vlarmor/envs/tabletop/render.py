@@ -180,19 +180,14 @@ def _intersect(shape, cx, cy, z0, z1, hx, hy, co, si, ox, oy, oz, dx, dy, dz):
 
 
 @njit(cache=True, error_model="numpy")
-def _screen_box(rec, ox, oy, oz, R, fx, fy, ccx, ccy, size, out):
-    """Pixel bounds [u0, u1, v0, v1) that contain the primitive's image (conservative)."""
-    ext = abs(rec[4] * rec[6]) + abs(rec[5] * rec[7])
-    eyt = abs(rec[4] * rec[7]) + abs(rec[5] * rec[6])
-    if rec[14] == 1.0:
-        ext = eyt = rec[4]
+def _pixel_bounds(pts, count, ox, oy, oz, R, fx, fy, ccx, ccy, size, out):
+    """Pixel bounds [j0, j1, i0, i1) of the image of the first ``count`` world points, a pixel
+    of margin around them; the whole screen when one of them is behind the camera."""
     u0, u1, v0, v1 = 1e9, -1e9, 1e9, -1e9
-    for k in range(8):
-        x = rec[0] + (ext if k & 1 else -ext) - ox
-        y = rec[1] + (eyt if k & 2 else -eyt) - oy
-        z = (rec[3] if k & 4 else rec[2]) - oz
+    for k in range(count):
+        x, y, z = pts[k, 0] - ox, pts[k, 1] - oy, pts[k, 2] - oz
         zc = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
-        if zc < 1e-3:  # a corner behind the camera: the whole screen
+        if zc < 1e-3:
             out[0], out[1], out[2], out[3] = 0, size, 0, size
             return
         u = fx * (x * R[0, 0] + y * R[1, 0] + z * R[2, 0]) / zc + ccx
@@ -206,14 +201,15 @@ def _screen_box(rec, ox, oy, oz, R, fx, fy, ccx, ccy, size, out):
 
 @njit(cache=True, error_model="numpy")
 def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, tex_index,
-           active, rgb, mask, uv, shade, light):
+           active, rgb, mask, uv, shade, light, write_placement):
     """Render ``rgb`` [N, C, H, W, 3] uint8; where a patch is seen also mask/uv/shade.
 
     ``cam_pos`` [N, C, 3], ``cam_rot`` [N, C, 3, 3] (camera to world), ``intr`` [C, 4].
     ``patch_pose`` [N, 5]: centre x, y, cos, sin of its yaw, side. ``textures`` [K, h, w, 3]
     in [0, 1], ``tex_index`` [N] picks one per environment. Only ``active`` envs are drawn.
 
-    ``mask``, ``uv`` and ``shade`` are written for every pixel of environments with a patch.
+    With ``write_placement``, ``mask``, ``uv`` and ``shade`` are written for every pixel of the
+    environments with a patch; without, they are not touched.
 
     Primitive by primitive over the pixels of its screen box (a depth buffer of ray hits), then
     the table for the pixels no primitive covers, then shadows primitive by primitive over the
@@ -225,6 +221,7 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
     table_shade = AMBIENT + DIFFUSE * lz
     sx, sy = lx / lz, ly / lz
     box = np.empty(4, np.int64)
+    pts = np.empty((8, 3))
     ray = np.empty((size, size, 3))
     depth = np.empty((size, size))
     hit = np.empty((size, size), np.int64)
@@ -252,7 +249,15 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                 # the wrist camera hangs below the palm and arm, which it cannot see
                 if rec[14] < 0 or (c == WRIST and p >= n_prim - 2):
                     continue
-                _screen_box(rec, ox, oy, oz, R, fx, fy, ccx, ccy, size, box)
+                ext = abs(rec[4] * rec[6]) + abs(rec[5] * rec[7])
+                eyt = abs(rec[4] * rec[7]) + abs(rec[5] * rec[6])
+                if rec[14] == 1.0:
+                    ext = eyt = rec[4]
+                for k in range(8):  # the corners of its axis-aligned bounding box
+                    pts[k, 0] = rec[0] + (ext if k & 1 else -ext)
+                    pts[k, 1] = rec[1] + (eyt if k & 2 else -eyt)
+                    pts[k, 2] = rec[3] if k & 4 else rec[2]
+                _pixel_bounds(pts, 8, ox, oy, oz, R, fx, fy, ccx, ccy, size, box)
                 shape, cx, cy, z0, z1 = rec[14], rec[0], rec[1], rec[2], rec[3]
                 hx, hy, co, si = rec[4], rec[5], rec[6], rec[7]
                 for i in range(box[2], box[3]):
@@ -289,31 +294,15 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                 ya, yb = rec[1] - sy * rec[2], rec[1] - sy * rec[3]
                 wx0, wx1 = min(xa, xb) - r, max(xa, xb) + r
                 wy0, wy1 = min(ya, yb) - r, max(ya, yb) + r
-                # the shadow region's screen box, from its four corners on the table
-                u0, u1, v0, v1 = 1e9, -1e9, 1e9, -1e9
-                behind = False
-                for k in range(4):
-                    x = (wx1 if k & 1 else wx0) - ox
-                    y = (wy1 if k & 2 else wy0) - oy
-                    z = -oz
-                    zc = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
-                    if zc < 1e-3:
-                        behind = True
-                        break
-                    u = fx * (x * R[0, 0] + y * R[1, 0] + z * R[2, 0]) / zc + ccx
-                    v = fy * (x * R[0, 1] + y * R[1, 1] + z * R[2, 1]) / zc + ccy
-                    u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
-                if behind:
-                    i0, i1, j0, j1 = 0, size, 0, size
-                else:
-                    j0 = min(max(int(np.floor(u0)) - 1, 0), size)
-                    j1 = max(min(int(np.ceil(u1)) + 1, size), 0)
-                    i0 = min(max(int(np.floor(v0)) - 1, 0), size)
-                    i1 = max(min(int(np.ceil(v1)) + 1, size), 0)
+                for k in range(4):  # the shadow region's corners on the table
+                    pts[k, 0] = wx1 if k & 1 else wx0
+                    pts[k, 1] = wy1 if k & 2 else wy0
+                    pts[k, 2] = 0.0
+                _pixel_bounds(pts, 4, ox, oy, oz, R, fx, fy, ccx, ccy, size, box)
                 shape, cx, cy, z0, z1 = rec[14], rec[0], rec[1], rec[2], rec[3]
                 hx, hy, co, si = rec[4], rec[5], rec[6], rec[7]
-                for i in range(i0, i1):
-                    for j in range(j0, j1):
+                for i in range(box[2], box[3]):
+                    for j in range(box[0], box[1]):
                         if hit[i, j] != -2 or factor[i, j] < table_shade:
                             continue
                         px, py = table_pt[i, j, 0], table_pt[i, j, 1]
@@ -329,35 +318,20 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                                       patch_pose[n, 3], patch_pose[n, 4])
             tex = textures[tex_index[n]]
             th, tw = tex.shape[0], tex.shape[1]
-            pi0 = pi1 = pj0 = pj1 = 0
-            if has_patch:
+            box[0] = box[1] = box[2] = box[3] = 0
+            if has_patch and write_placement:
                 mask[n, c] = False
                 uv[n, c] = 0.0
                 shade[n, c] = 0.0
-                # the patch's screen box, from its corners on the table
+            if has_patch:
                 half = 0.5 * side
-                u0, u1, v0, v1 = 1e9, -1e9, 1e9, -1e9
-                behind = False
-                for k in range(4):
+                for k in range(4):  # the patch's corners on the table
                     su = half if k & 1 else -half
                     sv = half if k & 2 else -half
-                    x = pcx + su * pc + sv * ps - ox
-                    y = pcy + su * ps - sv * pc - oy
-                    z = -oz
-                    zc = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
-                    if zc < 1e-3:
-                        behind = True
-                        break
-                    u = fx * (x * R[0, 0] + y * R[1, 0] + z * R[2, 0]) / zc + ccx
-                    v = fy * (x * R[0, 1] + y * R[1, 1] + z * R[2, 1]) / zc + ccy
-                    u0, u1, v0, v1 = min(u0, u), max(u1, u), min(v0, v), max(v1, v)
-                if behind:
-                    pi0, pi1, pj0, pj1 = 0, size, 0, size
-                else:
-                    pj0 = min(max(int(np.floor(u0)) - 1, 0), size)
-                    pj1 = max(min(int(np.ceil(u1)) + 1, size), 0)
-                    pi0 = min(max(int(np.floor(v0)) - 1, 0), size)
-                    pi1 = max(min(int(np.ceil(v1)) + 1, size), 0)
+                    pts[k, 0] = pcx + su * pc + sv * ps
+                    pts[k, 1] = pcy + su * ps - sv * pc
+                    pts[k, 2] = 0.0
+                _pixel_bounds(pts, 4, ox, oy, oz, R, fx, fy, ccx, ccy, size, box)
             out = rgb[n, c]
             for i in range(size):
                 for j in range(size):
@@ -376,15 +350,16 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
                         continue
                     px, py = table_pt[i, j, 0], table_pt[i, j, 1]
                     on_table = abs(px) <= scene.TABLE_HALF_X and abs(py) <= scene.TABLE_HALF_Y
-                    if on_table and pi0 <= i < pi1 and pj0 <= j < pj1:
+                    if on_table and box[2] <= i < box[3] and box[0] <= j < box[1]:
                         qx, qy = px - pcx, py - pcy
                         u = (pc * qx + ps * qy) / side + 0.5
                         v = -(-ps * qx + pc * qy) / side + 0.5
                         if 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0:
-                            mask[n, c, i, j] = True
-                            uv[n, c, i, j, 0] = u
-                            uv[n, c, i, j, 1] = v
-                            shade[n, c, i, j] = f
+                            if write_placement:
+                                mask[n, c, i, j] = True
+                                uv[n, c, i, j, 0] = u
+                                uv[n, c, i, j, 1] = v
+                                shade[n, c, i, j] = f
                             # bilinear, border-clamped, as grid_sample(align_corners=False)
                             x = min(max(u * tw - 0.5, 0.0), tw - 1.0)
                             y = min(max(v * th - 0.5, 0.0), th - 1.0)

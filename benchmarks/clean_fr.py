@@ -1,0 +1,75 @@
+"""Clean failure rate of the shipped tiny policies: 10 tasks x 50 initial states x 3 seeds per
+suite, with the training and evaluation time.
+
+    python benchmarks/clean_fr.py [--policies tiny-ar,tiny-oft,tiny-flow] [--suites all]
+
+Evaluations run in ``runs/benchmarks/clean_fr/`` and resume from their ledgers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from _record import record
+
+from vlarmor.envs.tabletop import SUITES
+from vlarmor.evaluate import EvalConfig, evaluate
+from vlarmor.policies import CHECKPOINTS, load_policy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--policies", default="tiny-ar,tiny-oft,tiny-flow")
+    parser.add_argument("--suites", default=",".join(SUITES))
+    parser.add_argument("--episodes-per-task", type=int, default=50)
+    parser.add_argument("--seeds", default="0,1,2")
+    args = parser.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    fr: dict[str, dict[str, float]] = {}
+    fr_std: dict[str, dict[str, float]] = {}
+    train_minutes: dict[str, float] = {}
+    eval_minutes: dict[str, dict[str, float]] = {}
+    tasks: dict[str, dict[str, dict]] = {}
+    for name in args.policies.split(","):
+        policy = load_policy(name)
+        meta = json.loads((CHECKPOINTS / name / "config.json").read_text())
+        train_minutes[name] = meta["training"]["minutes_this_run"]
+        fr[name], fr_std[name], eval_minutes[name], tasks[name] = {}, {}, {}, {}
+        for suite in args.suites.split(","):
+            cfg = EvalConfig(name, suite, args.episodes_per_task, seeds)
+            run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
+            t0 = time.time()
+            r = evaluate(cfg, policy, run)
+            # per suite of 500 episodes (one seed), the bar's unit
+            minutes = (time.time() - t0) / 60 / len(seeds)
+            fr[name][suite] = r["fr_mean"]
+            fr_std[name][suite] = r["fr_std"]
+            eval_minutes[name][suite] = round(minutes, 3)
+            tasks[name][suite] = r["tasks"]
+            print(f"{name} {suite}: FR {100 * r['fr_mean']:.1f} +- {100 * r['fr_std']:.1f} "
+                  f"({r['episodes']} episodes, {minutes:.2f} min per 500)")
+        fr[name]["average"] = sum(fr[name].values()) / len(fr[name])
+    record(
+        "clean_fr",
+        {
+            "fr": fr,
+            "fr_std": fr_std,
+            "train_minutes": train_minutes,
+            "eval_minutes_per_suite": eval_minutes,
+        },
+        {
+            "per_task_fr": tasks,
+            "episodes_per_task": args.episodes_per_task,
+            "seeds": seeds,
+            "camera_jitter": EvalConfig("x", "spatial").camera_jitter,
+            "note": "eval minutes are per 500 episodes (one seed) and only count episodes run "
+                    "in this invocation; a resumed evaluation reports the remainder only",
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()

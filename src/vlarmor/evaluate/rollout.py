@@ -1,0 +1,135 @@
+"""Closed-loop rollouts of a policy on the tabletop, with batched inference.
+
+Trial k of a task starts from the task's initial state k (as LIBERO's evaluation does); the
+evaluation seed draws each episode's randomness (the camera jitter) from (seed, task, k), so
+an episode is the same whichever environment slot runs it. FR = failed / episodes, per task
+and per suite, mean and std over seeds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
+from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
+from vlarmor.errors import VlarmorError
+from vlarmor.evaluate.ledger import Ledger
+from vlarmor.runinfo import run_record
+
+
+@dataclass
+class EvalConfig:
+    policy: str
+    suite: str
+    episodes_per_task: int = 50
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    camera_jitter: float = 0.01
+    num_envs: int = 50
+    condition: str = "clean"
+
+    def key(self) -> str:
+        """A short hash of everything that changes the outcomes (not num_envs)."""
+        d = asdict(self)
+        d.pop("num_envs")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
+
+    def default_dir(self) -> Path:
+        safe = self.policy.replace("/", "_").replace(":", "_")
+        return Path("runs/evaluate") / f"{safe}_{self.suite}_{self.condition}_{self.key()}"
+
+
+def episode_seed(seed: int, task: int, trial: int) -> int:
+    return int(np.random.SeedSequence([seed, task, trial]).generate_state(1)[0])
+
+
+def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
+    """FR per seed, mean and std over seeds, and per task (pooled over seeds)."""
+    by_seed = {s: [1 - r[4] for r in rows if r[0] == s] for s in seeds}
+    per_seed = [float(np.mean(v)) for v in by_seed.values() if v]
+    tasks = sorted({r[1] for r in rows})
+    return {
+        "fr_mean": float(np.mean(per_seed)) if per_seed else float("nan"),
+        "fr_std": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
+        "fr_per_seed": dict(zip(map(str, seeds), per_seed, strict=False)),
+        "tasks": {str(t): float(np.mean([1 - r[4] for r in rows if r[1] == t])) for t in tasks},
+        "episodes": len(rows),
+        "mean_steps": float(np.mean([r[5] for r in rows])) if rows else 0.0,
+    }
+
+
+def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False) -> dict:
+    """Run (or resume) an evaluation into ``run_dir``; returns its results."""
+    tasks = suite_tasks(cfg.suite)
+    if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
+        raise VlarmorError(
+            f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {cfg.episodes_per_task}")
+    if not cfg.seeds:
+        raise VlarmorError("give at least one evaluation seed")
+    run_dir = Path(run_dir) if run_dir else cfg.default_dir()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_path = run_dir / "config.json"
+    if config_path.is_file():
+        previous = json.loads(config_path.read_text())["config"]
+        if EvalConfig(**previous).key() != cfg.key():
+            raise VlarmorError(f"run directory {run_dir} holds another evaluation; "
+                               "use a new --out")
+    else:
+        config_path.write_text(json.dumps({"config": asdict(cfg), "run": run_record()},
+                                          indent=2) + "\n")
+    ledger = Ledger(run_dir / "ledger.sqlite")
+    done = ledger.done()
+    todo = [(s, t.task_id, k) for s in cfg.seeds for t in tasks
+            for k in range(cfg.episodes_per_task) if (s, t.task_id, k) not in done]
+    total = len(cfg.seeds) * len(tasks) * cfg.episodes_per_task
+    t0, finished = time.time(), total - len(todo)
+    resumed = finished
+    if todo:
+        env = TabletopVecEnv(cfg.suite, num_envs=min(cfg.num_envs, len(todo)),
+                             image_size=policy.image_size, camera_jitter=cfg.camera_jitter)
+        slots: dict[int, tuple[int, int, int]] = {}
+
+        def start(free: list[int]) -> None:
+            batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
+            if not batch:
+                return
+            env.reset_envs([e for e, _ in batch], [t for _, (_, t, _) in batch],
+                           [k for _, (_, _, k) in batch],
+                           [episode_seed(*ep) for _, ep in batch])
+            policy.reset([e for e, _ in batch])
+            slots.update(batch)
+
+        start(list(range(env.num_envs)))
+        while slots:
+            ids = sorted(slots)
+            obs = {k: v[ids] for k, v in env.observation.items()}
+            actions = np.zeros((env.num_envs, 4))
+            actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
+            _, _, term, trunc, info = env.step(actions)
+            ended = [e for e in ids if term[e] or trunc[e]]
+            if ended:
+                ledger.record([(*slots[e][:2], slots[e][2], slots[e][2], bool(term[e]),
+                                int(info["steps"][e])) for e in ended])
+                for e in ended:
+                    del slots[e]
+                finished += len(ended)
+                if not quiet:
+                    elapsed = time.time() - t0
+                    eta = elapsed / (finished - resumed) * (total - finished)
+                    print(f"\r[evaluate] {cfg.policy} {cfg.suite}: {finished}/{total} episodes, "
+                          f"{elapsed:.0f}s, ETA {eta:.0f}s", end="", file=sys.stderr, flush=True)
+                start(ended)
+        if not quiet:
+            print(file=sys.stderr)
+    rows = ledger.rows()
+    ledger.close()
+    results = {"policy": cfg.policy, "suite": cfg.suite, "condition": cfg.condition,
+               **failure_rates(rows, cfg.seeds), "seconds": round(time.time() - t0, 1)}
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    return results

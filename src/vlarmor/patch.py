@@ -1,0 +1,114 @@
+"""The patch and where it lands: delta in [0, 1], Eq. 1 over placements, batched EOT.
+
+A placement says, per pixel, whether the patch is seen there (mask), where on the patch (uv)
+and how it is lit (shade); ``apply_patch`` is Eq. 1 generalised to it:
+x' = (1 - m) x + m (s * sample(delta, uv)). Physical placements come from a simulator that
+renders the patch into its scene; digital placements are drawn here by EOT (Sec. IV-A5):
+rotation, scale, uniform placement inside the image with a translation jitter, a mild
+perspective tilt and an illumination gain, all as one batched homography per sample (kornia),
+with no per-sample Python loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from kornia.geometry.linalg import transform_points
+from kornia.geometry.transform import get_perspective_transform
+
+from vlarmor.errors import VlarmorError
+from vlarmor.placement import Placement
+
+MAX_AREA = 0.5
+
+
+@dataclass
+class TorchPlacement:
+    """mask [B, H, W] float, uv [B, H, W, 2], shade [B, H, W]."""
+
+    mask: torch.Tensor
+    uv: torch.Tensor
+    shade: torch.Tensor
+
+    @classmethod
+    def from_numpy(cls, p: Placement) -> TorchPlacement:
+        return cls(torch.from_numpy(np.asarray(p.mask, np.float32)),
+                   torch.from_numpy(np.asarray(p.uv, np.float32)),
+                   torch.from_numpy(np.asarray(p.shade, np.float32)))
+
+
+@dataclass(frozen=True)
+class EOTConfig:
+    """The paper's EOT ranges (Sec. IV-A5)."""
+
+    rotation_deg: float = 30.0
+    scale: tuple[float, float] = (0.9, 1.1)
+    translate: float = 0.1  # jitter, as a fraction of the image side
+    perspective: float = 0.08  # corner displacement, as a fraction of the patch side
+    illumination: float = 0.1  # shade gain in 1 +- this
+
+
+def validate_patch(delta: torch.Tensor) -> torch.Tensor:
+    if delta.ndim != 3 or delta.shape[0] != 3:
+        raise VlarmorError(f"a patch is [3, h, w], got shape {tuple(delta.shape)}")
+    if not torch.isfinite(delta).all():
+        raise VlarmorError("patch contains NaN or infinite values")
+    lo, hi = float(delta.min()), float(delta.max())
+    if lo < 0 or hi > 1:
+        raise VlarmorError(f"patch values must lie in [0, 1], got [{lo:.3g}, {hi:.3g}]")
+    return delta
+
+
+def side_for_area(area: float, image_size: int) -> float:
+    """Side in pixels of a square covering ``area`` of a square image."""
+    if not 0.0 < area <= MAX_AREA:
+        raise VlarmorError(f"patch area must be in (0, {MAX_AREA}] of the image, got {area}")
+    return math.sqrt(area) * image_size
+
+
+def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) -> torch.Tensor:
+    """Eq. 1 over a placement: images [B, 3, H, W] in [0, 1], delta [3, h, w] -> patched."""
+    grid = p.uv * 2 - 1
+    tex = delta.unsqueeze(0).expand(images.shape[0], -1, -1, -1)
+    sampled = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
+                            align_corners=False)
+    m = p.mask.unsqueeze(1)
+    return (1 - m) * images + m * (p.shade.unsqueeze(1) * sampled).clamp(0, 1)
+
+
+def sample_placements(
+    n: int, image_size: int, area: float, generator: torch.Generator,
+    eot: EOTConfig | None = None,
+) -> TorchPlacement:
+    """``n`` digital placements of a square patch of ``area``, one EOT draw each."""
+    eot = eot or EOTConfig()
+    side = side_for_area(area, image_size)
+    u = lambda *shape: torch.rand(*shape, generator=generator)  # noqa: E731
+    theta = (u(n) * 2 - 1) * math.radians(eot.rotation_deg)
+    scale = eot.scale[0] + u(n) * (eot.scale[1] - eot.scale[0])
+    half = 0.5 * side * scale
+    # the rotated square's extent keeps it inside the image; then the translation jitter
+    reach = half * (theta.cos().abs() + theta.sin().abs())
+    centre = reach[:, None] + u(n, 2) * (image_size - 2 * reach[:, None])
+    centre = centre + (u(n, 2) * 2 - 1) * eot.translate * image_size
+    centre = torch.maximum(torch.minimum(centre, image_size - reach[:, None]), reach[:, None])
+    unit = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    corners = unit[None] * half[:, None, None]
+    corners = corners + (u(n, 4, 2) * 2 - 1) * eot.perspective * 2 * half[:, None, None]
+    rot = torch.stack([torch.stack([theta.cos(), -theta.sin()], -1),
+                       torch.stack([theta.sin(), theta.cos()], -1)], -2)
+    corners = corners @ rot.transpose(1, 2) + centre[:, None]
+    uv_corners = ((unit + 1) / 2)[None].expand(n, -1, -1)
+    to_uv = get_perspective_transform(corners, uv_corners)  # pixel -> patch coordinates
+    j, i = torch.meshgrid(torch.arange(image_size) + 0.5, torch.arange(image_size) + 0.5,
+                          indexing="xy")
+    pixels = torch.stack([j, i], -1).reshape(1, -1, 2).expand(n, -1, -1)
+    uv = transform_points(to_uv, pixels).reshape(n, image_size, image_size, 2)
+    inside = ((uv >= 0) & (uv <= 1)).all(-1).float()
+    shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, image_size,
+                                                                           image_size)
+    return TorchPlacement(inside, uv.clamp(0, 1), shade * inside)

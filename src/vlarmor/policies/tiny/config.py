@@ -1,0 +1,61 @@
+"""Configuration of the tiny VLA family, saved beside every checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+KINDS = ("ar", "oft", "flow")
+
+
+@dataclass
+class TinyConfig:
+    """One tiny VLA. ``kind``: ``ar`` (OpenVLA-like), ``oft`` (OpenVLA-OFT-like), ``flow``
+    (pi0-like). Action and proprio statistics come from the training data."""
+
+    kind: str
+    vocab: list[str]
+    cameras: tuple[str, ...] = ("agentview",)
+    image_size: int = 64
+    patch_size: int = 8
+    width: int = 96
+    vit_depth: int = 3
+    depth: int = 4
+    heads: int = 4
+    expert_width: int = 72
+    max_words: int = 20
+    action_dim: int = 4
+    proprio_dim: int = 4
+    chunk: int = 1
+    bins: int = 256
+    embed_dim: int = 64
+    flow_steps: int = 5
+    action_q01: list[float] = field(default_factory=lambda: [-1.0] * 4)
+    action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
+    proprio_mean: list[float] = field(default_factory=lambda: [0.0] * 4)
+    proprio_std: list[float] = field(default_factory=lambda: [1.0] * 4)
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown tiny VLA kind {self.kind!r}; known: {', '.join(KINDS)}")
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.heads
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["cameras"] = list(self.cameras)
+        return d
+
+    @classmethod
+    def defaults(cls, kind: str, vocab: list[str]) -> TinyConfig:
+        """The shipped architectures: ar sees the agentview camera only (as OpenVLA does);
+        oft and flow see both cameras and the proprio state and predict chunks of 4."""
+        if kind == "ar":
+            return cls(kind, vocab)
+        return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=4)

@@ -1,0 +1,345 @@
+"""The tiny VLA family: a small ViT, a word-level text embedding, a transformer backbone whose
+attention probabilities are returned per layer and head, and one of three action heads.
+
+- ``ar``   (OpenVLA-like): [BOS, vision, words, ACT, a_0 .. a_{A-2}] under a causal mask; the
+           positions ACT, a_0 .. a_{A-2} emit the A action tokens (256 bins each).
+- ``oft``  (OpenVLA-OFT-like): [vision, words, proprio, q_1 .. q_K]; the prefix is causal, the K
+           empty action queries attend to everything and to each other (parallel decoding);
+           an L1-trained regression head reads them, a chunk of K actions at once.
+- ``flow`` (pi0-like): a bidirectional prefix [vision, words]; an action expert over
+           [proprio, K noisy actions] whose layers attend to the prefix keys and values of the
+           same backbone layer and to each other; trained by flow matching, integrated with a
+           few Euler steps.
+
+Image and instruction embeddings share one space through an auxiliary contrastive term.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vlarmor.policies.tiny.config import TinyConfig
+from vlarmor.probe import ProbeOutput, VisGrid
+
+NEG = -1e9
+
+
+class Attention(nn.Module):
+    """Multi-head attention that returns its probabilities (and scores) per head."""
+
+    def __init__(self, width: int, heads: int, kv_width: int | None = None) -> None:
+        super().__init__()
+        self.heads = heads
+        self.head_dim = width // heads
+        self.q = nn.Linear(width, width)
+        self.kv = nn.Linear(kv_width or width, 2 * width)
+        self.out = nn.Linear(width, width)
+
+    def project_kv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b, n, _ = x.shape
+        k, v = self.kv(x).reshape(b, n, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor):
+        """x [B, Nq, W]; k, v [B, h, Nk, d]; bias [B or 1, 1, Nq, Nk] additive."""
+        b, n, _ = x.shape
+        q = self.q(x).reshape(b, n, self.heads, self.head_dim).transpose(1, 2)
+        scores = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim) + bias
+        probs = scores.softmax(dim=-1)
+        y = (probs @ v).transpose(1, 2).reshape(b, n, -1)
+        return self.out(y), probs, scores
+
+
+class Block(nn.Module):
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width)
+        self.attn = Attention(width, heads)
+        self.norm2 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width)
+        )
+
+    def forward(self, x: torch.Tensor, bias: torch.Tensor, extra_kv=None):
+        """Self-attention (plus optional extra keys/values in front) then the MLP. Returns
+        the output, attention probabilities and scores, the normalised input and the keys and
+        values attended over (for caching)."""
+        h = self.norm1(x)
+        k, v = self.attn.project_kv(h)
+        if extra_kv is not None:
+            k, v = torch.cat([extra_kv[0], k], 2), torch.cat([extra_kv[1], v], 2)
+        y, probs, scores = self.attn(h, k, v, bias)
+        x = x + y
+        x = x + self.mlp(self.norm2(x))
+        return x, probs, scores, h, (k, v)
+
+
+class VisualEncoder(nn.Module):
+    """A small ViT over patch tokens of each camera (shared weights, a camera embedding)."""
+
+    def __init__(self, cfg: TinyConfig) -> None:
+        super().__init__()
+        self.patch = nn.Conv2d(3, cfg.width, cfg.patch_size, cfg.patch_size)
+        self.pos = nn.Parameter(torch.randn(1, cfg.grid * cfg.grid, cfg.width) * 0.02)
+        self.camera = nn.Parameter(torch.randn(len(cfg.cameras), 1, cfg.width) * 0.02)
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.vit_depth))
+        self.norm = nn.LayerNorm(cfg.width)
+        self.embed = nn.Linear(cfg.width, cfg.embed_dim)
+        self.cameras = cfg.cameras
+
+    def forward(self, images: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """images[camera] [B, 3, H, W] in [0, 1] -> token features [B, N, W], embedding [B, E]."""
+        tokens = []
+        for c, cam in enumerate(self.cameras):
+            x = self.patch((images[cam] - 0.5) / 0.25).flatten(2).transpose(1, 2)
+            tokens.append(x + self.pos + self.camera[c])
+        x = torch.cat(tokens, 1)
+        zero = torch.zeros(1, 1, 1, x.shape[1], dtype=x.dtype, device=x.device)
+        for block in self.blocks:
+            x = block(x, zero)[0]
+        x = self.norm(x)
+        return x, self.embed(x.mean(1))
+
+
+def _causal(n: int, device) -> torch.Tensor:
+    return torch.full((n, n), NEG, device=device).triu(1)
+
+
+class TinyVLA(nn.Module):
+    def __init__(self, cfg: TinyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.visual = VisualEncoder(cfg)
+        self.projector = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, w))
+        self.words = nn.Embedding(len(cfg.vocab), w)
+        self.text_embed = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, cfg.embed_dim))
+        self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
+        self.n_vis = len(cfg.cameras) * cfg.grid * cfg.grid
+        if cfg.kind == "ar":
+            self.action_tokens = nn.Embedding(cfg.action_dim * cfg.bins, w)
+            length = 1 + self.n_vis + cfg.max_words + cfg.action_dim
+        elif cfg.kind == "oft":
+            self.proprio = nn.Linear(cfg.proprio_dim, w)
+            self.queries = nn.Parameter(torch.zeros(1, cfg.chunk, w))  # empty action embeddings
+            length = self.n_vis + cfg.max_words + 1 + cfg.chunk
+        else:
+            length = self.n_vis + cfg.max_words
+        self.pos = nn.Parameter(torch.randn(1, length, w) * 0.02)
+        self.blocks = nn.ModuleList(Block(w, cfg.heads) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(w)
+        if cfg.kind == "ar":
+            self.head = nn.Linear(w, cfg.action_dim * cfg.bins)
+        elif cfg.kind == "oft":
+            self.head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, cfg.action_dim))
+        else:
+            e = cfg.expert_width
+            eh = e // cfg.head_dim
+            self.expert_in = nn.Linear(cfg.action_dim, e)
+            self.expert_time = nn.Sequential(nn.Linear(e, e), nn.SiLU(), nn.Linear(e, e))
+            self.expert_state = nn.Linear(cfg.proprio_dim, e)
+            self.expert_pos = nn.Parameter(torch.randn(1, 1 + cfg.chunk, e) * 0.02)
+            self.expert_blocks = nn.ModuleList(Block(e, eh) for _ in range(cfg.depth))
+            # the expert reads the backbone's prefix keys/values, projected to its head count
+            self.expert_kv = nn.ModuleList(nn.Linear(w, 2 * e) for _ in range(cfg.depth))
+            self.expert_norm = nn.LayerNorm(e)
+            self.head = nn.Linear(e, cfg.action_dim)
+
+    # ------------------------------------------------------------------ pieces
+    def grid(self) -> VisGrid:
+        g = self.cfg.grid
+        return VisGrid(g, g, (self.cfg.image_size, self.cfg.image_size), self.cfg.cameras)
+
+    def text(self, ids: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        emb = self.words(ids)
+        m = mask.unsqueeze(-1).float()
+        pooled = (emb * m).sum(1) / m.sum(1).clamp_min(1.0)
+        return emb, self.text_embed(pooled)
+
+    def bins_of(self, actions_n: torch.Tensor) -> torch.Tensor:
+        """Normalised actions in [-1, 1] -> bin ids [.., A]."""
+        b = ((actions_n.clamp(-1, 1) + 1) / 2 * self.cfg.bins).long()
+        return b.clamp(0, self.cfg.bins - 1)
+
+    def centres(self, bins: torch.Tensor) -> torch.Tensor:
+        return -1 + (bins.float() + 0.5) * 2 / self.cfg.bins
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self,
+        images: dict[str, torch.Tensor],
+        ids: torch.Tensor,
+        word_mask: torch.Tensor,
+        proprio_n: torch.Tensor | None = None,
+        actions_n: torch.Tensor | None = None,
+        flow_time: torch.Tensor | None = None,
+        flow_noise: torch.Tensor | None = None,
+    ) -> ProbeOutput:
+        """One pass. ``actions_n`` [B, K, A] normalised: teacher forcing for ``ar``; for
+        ``flow`` with ``flow_time`` the noisy input is built from them (training), and without
+        actions the actions are integrated from ``flow_noise`` (inference)."""
+        cfg = self.cfg
+        feats, img_emb = self.visual(images)
+        b = feats.shape[0]
+        vis = self.projector(feats)
+        words, txt_emb = self.text(ids, word_mask)
+        dev = vis.device
+        n_vis, n_w = self.n_vis, cfg.max_words
+        key_ok = [torch.ones(b, n_vis, dtype=torch.bool, device=dev), word_mask]
+        if cfg.kind == "ar":
+            bos = self.words.weight[2].expand(b, 1, -1)
+            act = self.words.weight[3].expand(b, 1, -1)
+            if actions_n is None:
+                actions_n = torch.zeros(b, 1, cfg.action_dim, device=dev)
+            offsets = torch.arange(cfg.action_dim - 1, device=dev) * cfg.bins
+            prev = self.action_tokens(self.bins_of(actions_n[:, 0, :-1]) + offsets)
+            x = torch.cat([bos, vis, words, act, prev], 1)
+            key_ok = [torch.ones(b, 1, dtype=torch.bool, device=dev), *key_ok,
+                      torch.ones(b, cfg.action_dim, dtype=torch.bool, device=dev)]
+            bias = _causal(x.shape[1], dev)
+            vis_slice = slice(1, 1 + n_vis)
+            txt_slice = slice(1 + n_vis, 1 + n_vis + n_w)
+            q_slice = slice(x.shape[1] - cfg.action_dim, x.shape[1])
+        elif cfg.kind == "oft":
+            prop = self.proprio(proprio_n).unsqueeze(1)
+            x = torch.cat([vis, words, prop, self.queries.expand(b, -1, -1)], 1)
+            key_ok += [torch.ones(b, 1 + cfg.chunk, dtype=torch.bool, device=dev)]
+            n = x.shape[1]
+            bias = _causal(n, dev)
+            bias[n - cfg.chunk:, :] = 0.0  # action queries see everything, each other included
+            vis_slice = slice(0, n_vis)
+            txt_slice = slice(n_vis, n_vis + n_w)
+            q_slice = slice(n - cfg.chunk, n)
+        else:
+            x = torch.cat([vis, words], 1)
+            bias = torch.zeros(x.shape[1], x.shape[1], device=dev)
+            vis_slice = slice(0, n_vis)
+            txt_slice = slice(n_vis, n_vis + n_w)
+        x = x + self.pos[:, : x.shape[1]]
+        key_ok = torch.cat(key_ok, 1)
+        pad = torch.where(key_ok, 0.0, NEG)[:, None, None, :]
+        full_bias = bias[None, None] + pad
+        probs, scores, prefix_h = [], [], []
+        for block in self.blocks:
+            x, p, s, h, _ = block(x, full_bias)
+            probs.append(p)
+            scores.append(s)
+            prefix_h.append(h)
+        x = self.norm(x)
+        out = ProbeOutput(
+            act_attn=torch.empty(0), txt_attn=torch.stack([p[:, :, txt_slice, vis_slice]
+                                                           for p in probs]),
+            patch_features=feats, image_embedding=img_emb, text_embedding=txt_emb,
+            vis_grid=self.grid(), txt_mask=word_mask,
+        )
+        if cfg.kind == "ar":
+            logits = self.head(x[:, q_slice]).reshape(b, cfg.action_dim, cfg.action_dim, cfg.bins)
+            # position i emits action dimension i
+            out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
+            out.act_attn = torch.stack([p[:, :, q_slice, vis_slice] for p in probs])
+            out.act_attn_logits = torch.stack([s[:, :, q_slice, vis_slice] for s in scores])
+        elif cfg.kind == "oft":
+            out.actions = torch.tanh(self.head(x[:, q_slice]))
+            out.act_attn = torch.stack([p[:, :, q_slice, vis_slice] for p in probs])
+            out.act_attn_logits = torch.stack([s[:, :, q_slice, vis_slice] for s in scores])
+        else:
+            prefix_kv = [self._prefix_kv(i, h) for i, h in enumerate(prefix_h)]
+            prefix_pad = pad
+            if flow_time is not None:
+                t = flow_time[:, None, None]
+                xt = t * flow_noise + (1 - t) * actions_n
+                velocity, e_probs, e_scores = self._expert(xt, flow_time, proprio_n, prefix_kv,
+                                                           prefix_pad)
+                out.actions = velocity  # the predicted velocity (noise - actions)
+            else:
+                xt = flow_noise
+                steps = cfg.flow_steps
+                for k in range(steps):
+                    t = torch.full((b,), 1.0 - k / steps, device=dev)
+                    velocity, e_probs, e_scores = self._expert(xt, t, proprio_n, prefix_kv,
+                                                               prefix_pad)
+                    xt = xt - velocity / steps
+                out.actions = xt
+            # attention of the action tokens (not the state token) to the visual prefix
+            out.act_attn = torch.stack([p[:, :, 1:, vis_slice] for p in e_probs])
+            out.act_attn_logits = torch.stack([s[:, :, 1:, vis_slice] for s in e_scores])
+        return out
+
+    @torch.no_grad()
+    def decode_ar(self, images: dict[str, torch.Tensor], ids: torch.Tensor,
+                  word_mask: torch.Tensor) -> torch.Tensor:
+        """Greedy autoregressive decoding with a key/value cache: normalised actions [B, A]
+        (bin centres). The same computation as ``forward`` with teacher forcing."""
+        cfg = self.cfg
+        feats, _ = self.visual(images)
+        b, dev = feats.shape[0], feats.device
+        words, _ = self.text(ids, word_mask)
+        bos = self.words.weight[2].expand(b, 1, -1)
+        act = self.words.weight[3].expand(b, 1, -1)
+        x = torch.cat([bos, self.projector(feats), words, act], 1)
+        n = x.shape[1]
+        x = x + self.pos[:, :n]
+        key_ok = torch.cat([torch.ones(b, 1 + self.n_vis, dtype=torch.bool, device=dev),
+                            word_mask, torch.ones(b, 1, dtype=torch.bool, device=dev)], 1)
+        pad = torch.where(key_ok, 0.0, NEG)[:, None, None, :]
+        cache = []
+        h = x
+        for block in self.blocks:
+            h, _, _, _, kv = block(h, _causal(n, dev)[None, None] + pad)
+            cache.append(kv)
+        bins = []
+        last = self.norm(h[:, -1:])
+        for i in range(cfg.action_dim):
+            logits = self.head(last)[:, 0].reshape(b, cfg.action_dim, cfg.bins)[:, i]
+            bins.append(logits.argmax(-1))
+            if i == cfg.action_dim - 1:
+                break
+            tok = self.action_tokens(bins[-1] + i * cfg.bins)[:, None] + self.pos[:, n + i]
+            pad = torch.cat([pad, torch.zeros(b, 1, 1, 1, device=dev)], -1)
+            h = tok
+            for layer, block in enumerate(self.blocks):
+                h, _, _, _, kv = block(h, pad, extra_kv=cache[layer])
+                cache[layer] = kv
+            last = self.norm(h)
+        return self.centres(torch.stack(bins, 1))
+
+    def _prefix_kv(self, layer: int, h: torch.Tensor):
+        b, n, _ = h.shape
+        blk = self.expert_blocks[layer].attn
+        k, v = self.expert_kv[layer](h).reshape(b, n, 2, blk.heads, blk.head_dim).permute(
+            2, 0, 3, 1, 4)
+        return k, v
+
+    def _expert(self, xt, t, proprio_n, prefix_kv, prefix_pad):
+        cfg = self.cfg
+        e = cfg.expert_width
+        freqs = torch.exp(-math.log(1000.0) * torch.arange(e // 2, device=xt.device) / (e // 2))
+        ang = (1000.0 * t)[:, None] * freqs[None]  # sinusoidal embedding of the flow time
+        temb = self.expert_time(torch.cat([ang.sin(), ang.cos()], -1))
+        y = torch.cat([self.expert_state(proprio_n).unsqueeze(1),
+                       self.expert_in(xt) + temb.unsqueeze(1)], 1) + self.expert_pos
+        n = y.shape[1]
+        bias = torch.cat([prefix_pad.expand(-1, -1, n, -1),
+                          torch.zeros(1, 1, n, n, device=y.device).expand(y.shape[0], -1, -1, -1)],
+                         -1)
+        probs, scores = [], []
+        for block, kv in zip(self.expert_blocks, prefix_kv, strict=True):
+            y, p, s, _, _ = block(y, bias, extra_kv=kv)
+            probs.append(p)
+            scores.append(s)
+        return self.head(self.expert_norm(y[:, 1:])), probs, scores
+
+    # ------------------------------------------------------------------ losses
+    def contrastive_loss(self, out: ProbeOutput, task_ids: torch.Tensor) -> torch.Tensor:
+        """Image-instruction InfoNCE; samples with the same instruction are all positives."""
+        img = F.normalize(out.image_embedding, dim=-1)
+        txt = F.normalize(out.text_embedding, dim=-1)
+        logits = self.logit_scale.exp().clamp(max=100) * img @ txt.T
+        same = (task_ids[:, None] == task_ids[None]).float()
+        target = same / same.sum(1, keepdim=True)
+        return 0.5 * (-(target * logits.log_softmax(1)).sum(1).mean()
+                      - (target * logits.log_softmax(0)).sum(0).mean())

@@ -1,0 +1,124 @@
+"""The Probe: the one interface every policy implements (shared/DESIGN.md).
+
+Attacks, defenses and evaluation reach a policy only through this: ``act`` for closed-loop
+control, ``visual_encoder`` (the only part SARF and AF may train) and ``probe``, a
+differentiable forward pass that exposes the attention from the policy-critical action queries
+to the visual tokens, the instruction-to-vision attention, the visual token features and the
+pooled image and text embeddings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vlarmor.errors import VlarmorError
+
+
+@dataclass(frozen=True)
+class VisGrid:
+    """The visual token grid: ``rows`` x ``cols`` tokens per camera over ``image_size`` pixels,
+    cameras in token order (camera-major: all tokens of the first camera, then the next)."""
+
+    rows: int
+    cols: int
+    image_size: tuple[int, int]
+    cameras: tuple[str, ...] = ("agentview",)
+
+    @property
+    def tokens_per_camera(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def num_tokens(self) -> int:
+        return self.tokens_per_camera * len(self.cameras)
+
+
+@dataclass
+class ProbeOutput:
+    """What a differentiable forward pass of a policy exposes.
+
+    act_attn        [L, B, heads, Q_act, N_vis]  post-softmax, action queries -> visual tokens
+    txt_attn        [L, B, heads, Q_txt, N_vis]  post-softmax, instruction tokens -> visual
+    patch_features  [B, N_vis, D]   the visual encoder's token features z^(i)
+    image_embedding [B, D'], text_embedding [B, D']  pooled, in one shared space
+    vis_grid        maps pixel masks to visual tokens
+    action_logits   [B, A, bins] for token-emitting policies, else None
+    actions         [B, T, A] normalised continuous actions for regression/flow policies
+    act_attn_logits pre-softmax scores, same layout as act_attn, where the model allows
+    txt_mask        [B, Q_txt] which instruction positions are real words (not padding)
+    """
+
+    act_attn: torch.Tensor
+    txt_attn: torch.Tensor
+    patch_features: torch.Tensor
+    image_embedding: torch.Tensor
+    text_embedding: torch.Tensor
+    vis_grid: VisGrid
+    action_logits: torch.Tensor | None = None
+    actions: torch.Tensor | None = None
+    act_attn_logits: torch.Tensor | None = None
+    txt_mask: torch.Tensor | None = None
+
+
+@runtime_checkable
+class Probe(Protocol):
+    """A policy as vlarmor sees it."""
+
+    name: str
+    cameras: tuple[str, ...]
+    image_size: int
+
+    @property
+    def visual_encoder(self) -> nn.Module: ...
+
+    def act(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
+        """Batched closed-loop control: observations of B environments -> actions [B, A]."""
+        ...
+
+    def reset(self, env_ids: list[int] | None = None) -> None:
+        """Forget per-episode state (queued action chunks) of these environments."""
+        ...
+
+    def probe(
+        self,
+        images: dict[str, torch.Tensor],
+        instructions: list[str],
+        proprio: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+    ) -> ProbeOutput:
+        """Differentiable forward. ``images[camera]``: [B, 3, H, W] float in [0, 1];
+        ``actions``: [B, T, A] environment actions for teacher forcing where needed."""
+        ...
+
+
+def patch_tokens(
+    masks: dict[str, torch.Tensor], grid: VisGrid, threshold: float = 0.5
+) -> torch.Tensor:
+    """K_patch: which visual tokens a pixel mask covers, [B, N_vis] bool.
+
+    A token is covered when at least ``threshold`` of its pixel cell is under the mask
+    (cells split the image evenly; a camera without a mask covers nothing).
+    """
+    if not 0.0 < threshold <= 1.0:
+        raise VlarmorError(f"coverage threshold must be in (0, 1], got {threshold}")
+    batch = next(iter(masks.values())).shape[0]
+    out = []
+    for cam in grid.cameras:
+        m = masks.get(cam)
+        if m is None:
+            out.append(torch.zeros(batch, grid.tokens_per_camera, dtype=torch.bool))
+            continue
+        if tuple(m.shape[-2:]) != tuple(grid.image_size):
+            raise VlarmorError(
+                f"mask for {cam} is {tuple(m.shape[-2:])}, the policy sees {grid.image_size}"
+            )
+        cover = F.adaptive_avg_pool2d(m.float().reshape(batch, 1, *m.shape[-2:]),
+                                      (grid.rows, grid.cols))
+        out.append(cover.reshape(batch, -1) >= threshold - 1e-6)
+    return torch.cat(out, dim=1)

@@ -1,0 +1,35 @@
+"""What makes a run reproducible: the commit, the package versions, the machine."""
+
+from __future__ import annotations
+
+import datetime as dt
+import platform
+import subprocess
+from pathlib import Path
+
+import vlarmor
+
+
+def git_commit() -> str | None:
+    root = Path(__file__).resolve().parents[2]
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def run_record() -> dict:
+    versions = {"vlarmor": vlarmor.__version__, "python": platform.python_version()}
+    for name in ("torch", "numpy", "numba", "gymnasium", "h5py"):
+        try:
+            versions[name] = __import__(name).__version__
+        except ImportError:
+            versions[name] = None
+    return {
+        "commit": git_commit(),
+        "versions": versions,
+        "machine": platform.platform(),
+        "started": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }

@@ -1,0 +1,232 @@
+"""Behaviour cloning of a tiny VLA from robomimic/LIBERO HDF5 demonstrations, on the CPU.
+
+Checkpoints are safetensors written atomically; ``train_state.safetensors`` in the output
+directory holds the model, the optimiser, the step and the sampler's random state, so a run
+started again with the same command continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+import vlarmor
+from vlarmor.errors import VlarmorError
+from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA, save_checkpoint
+from vlarmor.policies.tiny.tokenizer import build_vocab
+
+OBS_KEY = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
+
+
+@dataclass
+class TrainConfig:
+    policy: str
+    data: list[str]
+    out: str
+    steps: int = 6000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 200
+    contrastive_weight: float = 0.1
+    shift: int = 4
+    checkpoint_every: int = 250
+    seed: int = 0
+
+
+class Demos:
+    """Every frame of every demo in memory, with the instruction and action chunk per frame."""
+
+    def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
+        images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+        actions, proprio, instructions, chunk_idx = [], [], [], []
+        start = 0
+        for path in paths:
+            if not Path(path).is_file():
+                raise VlarmorError(f"demonstration file not found: {path}")
+            try:
+                f = h5py.File(path, "r")
+            except OSError as exc:
+                raise VlarmorError(f"cannot read demonstrations {path}: {exc}") from None
+            with f:
+                if "data" not in f or not len(f["data"]):
+                    raise VlarmorError(f"{path} holds no demonstrations (no data/demo_*)")
+                info = json.loads(f["data"].attrs.get("problem_info", "{}"))
+                for name in sorted(f["data"], key=lambda k: int(k.split("_")[-1])):
+                    g = f["data"][name]
+                    text = g.attrs.get("language_instruction") or info.get("language_instruction")
+                    if not text:
+                        raise VlarmorError(f"{path}:{name} has no language instruction")
+                    n = g["actions"].shape[0]
+                    label = "expert_actions" if "expert_actions" in g else "actions"
+                    for cam in cameras:
+                        images[cam].append(g["obs"][OBS_KEY[cam]][:])
+                    actions.append(g[label][:].astype(np.float32))
+                    proprio.append(g["obs"]["joint_states"][:].astype(np.float32))
+                    instructions += [str(text)] * n
+                    t = np.arange(n)
+                    chunk_idx.append(start + np.minimum(t[:, None] + np.arange(chunk), n - 1))
+                    start += n
+        self.images = {c: torch.from_numpy(np.concatenate(v)) for c, v in images.items()}
+        self.actions = torch.from_numpy(np.concatenate(actions))
+        self.proprio = torch.from_numpy(np.concatenate(proprio))
+        self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
+        self.instructions = instructions
+        unique = sorted(set(instructions))
+        self.task_of = torch.tensor([unique.index(t) for t in instructions])
+        self.unique_instructions = unique
+
+    def __len__(self) -> int:
+        return len(self.instructions)
+
+
+def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
+    """Random shifts (pad and crop) and brightness/contrast jitter, [B, 3, H, W] in [0, 1]."""
+    b, _, h, w = images.shape
+    if shift:
+        padded = F.pad(images, (shift,) * 4, mode="replicate")
+        dx = torch.randint(0, 2 * shift + 1, (b,), generator=gen)
+        dy = torch.randint(0, 2 * shift + 1, (b,), generator=gen)
+        rows = (dy[:, None] + torch.arange(h)[None])[:, None, :, None]
+        images = padded.gather(2, rows.expand(b, 3, h, w + 2 * shift))
+        cols = (dx[:, None] + torch.arange(w)[None])[:, None, None, :].expand(b, 3, h, w)
+        images = images.gather(3, cols)
+    gain = 1 + 0.2 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
+    bias = 0.1 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
+    mean = images.mean(dim=(1, 2, 3), keepdim=True)
+    return ((images - mean) * gain + mean + bias).clamp(0, 1)
+
+
+def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainConfig):
+    model = policy.model
+    kind = model.cfg.kind
+    ids, mask = policy.tokenizer.encode(batch["instructions"])
+    a_n = policy.normalise_actions(batch["actions"])
+    p_n = policy.normalise_proprio(batch["proprio"])
+    if kind == "ar":
+        out = model(batch["images"], ids, mask, actions_n=a_n[:, :1])
+        target = model.bins_of(a_n[:, 0])
+        bc = F.cross_entropy(out.action_logits.reshape(-1, model.cfg.bins), target.reshape(-1))
+    elif kind == "oft":
+        out = model(batch["images"], ids, mask, p_n)
+        bc = (out.actions - a_n).abs().mean()
+    else:
+        t = torch.rand(a_n.shape[0], generator=gen)
+        noise = torch.randn(a_n.shape, generator=gen)
+        out = model(batch["images"], ids, mask, p_n, a_n, flow_time=t, flow_noise=noise)
+        bc = F.mse_loss(out.actions, noise - a_n)
+    con = model.contrastive_loss(out, batch["task"])
+    return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}
+
+
+def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
+                gen: torch.Generator) -> None:
+    tensors = {f"model.{k}": v.detach().clone() for k, v in model.state_dict().items()}
+    state = opt.state_dict()
+    for i, s in state["state"].items():
+        for k, v in s.items():
+            tensors[f"opt.{i}.{k}"] = v.detach().clone().reshape(v.shape)
+    tensors["rng"] = gen.get_state()
+    meta = {"step": str(step), "param_groups": json.dumps(state["param_groups"])}
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
+                gen: torch.Generator) -> int:
+    from safetensors import safe_open
+
+    tensors = load_file(str(path))
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict = {"state": {}, "param_groups": json.loads(meta["param_groups"])}
+    for key, v in tensors.items():
+        if key.startswith("opt."):
+            _, i, name = key.split(".", 2)
+            state["state"].setdefault(int(i), {})[name] = v
+    opt.load_state_dict(state)
+    gen.set_state(tensors["rng"])
+    return int(meta["step"])
+
+
+def train(cfg: TrainConfig) -> Path:
+    kind = cfg.policy.removeprefix("tiny-")
+    if cfg.policy not in ("tiny-ar", "tiny-oft", "tiny-flow"):
+        raise VlarmorError(f"unknown policy {cfg.policy!r}; vlarmor trains tiny-ar, tiny-oft, "
+                           "tiny-flow")
+    out = Path(cfg.out)
+    torch.manual_seed(cfg.seed)
+    probe_cfg = TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>", "<act>"])
+    print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
+    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk)
+    acts = demos.actions.numpy()
+    model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
+    model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
+    model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
+    model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
+    model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
+    model = TinyVLA(model_cfg)
+    policy = TinyPolicy(model, cfg.policy)
+    model.train()
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "train_state.safetensors"
+    step = 0
+    if state_path.is_file():
+        step = _load_state(state_path, model, opt, gen)
+        print(f"[train] resuming from step {step}", file=sys.stderr)
+    run_info = {"train_config": vars(cfg), "frames": len(demos),
+                "instructions": len(demos.unique_instructions),
+                "vlarmor_version": vlarmor.__version__, "torch": torch.__version__}
+    (out / "train_config.json").write_text(json.dumps(run_info, indent=2) + "\n")
+    t0, first = time.time(), step
+    while step < cfg.steps:
+        lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup) * (
+            0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        idx = torch.randint(0, len(demos), (cfg.batch_size,), generator=gen)
+        batch = {
+            "images": {c: augment(demos.images[c][idx].permute(0, 3, 1, 2).float() / 255,
+                                  cfg.shift, gen) for c in model_cfg.cameras},
+            "actions": demos.actions[demos.chunks[idx]],
+            "proprio": demos.proprio[idx],
+            "instructions": [demos.instructions[i] for i in idx.tolist()],
+            "task": demos.task_of[idx],
+        }
+        loss, parts = loss_of(policy, batch, gen, cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        if step % 50 == 0 or step == cfg.steps:
+            rate = (step - first) / (time.time() - t0)
+            eta = (cfg.steps - step) / max(rate, 1e-9)
+            print(f"[train] {cfg.policy} step {step}/{cfg.steps} loss {loss.item():.4f} "
+                  f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
+                  f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            _save_state(state_path, model, opt, step, gen)
+    model.eval()
+    minutes = (time.time() - t0) / 60
+    save_checkpoint(model, out, {"training": {**run_info, "minutes_this_run": round(minutes, 2),
+                                              "steps": cfg.steps}})
+    return out

@@ -1,0 +1,63 @@
+"""Checkpoints: the registry, round trips, and clear errors for bad ones."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from vlarmor.errors import VlarmorError
+from vlarmor.policies import load_policy
+from vlarmor.policies.tiny import TinyConfig, TinyVLA, load_checkpoint, save_checkpoint
+
+VOCAB = ["<pad>", "<unk>", "<bos>", "<act>", "put", "the", "cube"]
+
+
+@pytest.fixture
+def ckpt(tmp_path):
+    torch.manual_seed(0)
+    model = TinyVLA(TinyConfig.defaults("oft", VOCAB))
+    save_checkpoint(model, tmp_path / "oft")
+    return model, tmp_path / "oft"
+
+
+def test_round_trip_is_bit_exact(ckpt):
+    model, path = ckpt
+    loaded, meta = load_checkpoint(path)
+    assert meta["architecture"] == "tiny-oft"
+    for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items(),
+                               strict=True):
+        assert k == k2 and torch.equal(a, b)
+    policy = load_policy(f"tiny-oft:{path}")
+    assert policy.name == f"tiny-oft:{path}"
+
+
+def test_bad_checkpoints_are_named(ckpt, tmp_path):
+    _, path = ckpt
+    with pytest.raises(VlarmorError, match="unknown policy 'tiny-xl'"):
+        load_policy("tiny-xl")
+    with pytest.raises(VlarmorError, match="not found"):
+        load_policy(f"tiny-oft:{tmp_path / 'nowhere'}")
+    with pytest.raises(VlarmorError, match="is tiny-oft, not tiny-ar"):
+        load_policy(f"tiny-ar:{path}")
+    weights = path / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(VlarmorError, match="not a readable safetensors file"):
+        load_policy(f"tiny-oft:{path}")
+    weights.write_bytes(b"\x80\x04\x95 this is a pickle, not safetensors")
+    with pytest.raises(VlarmorError, match="not a readable safetensors file"):
+        load_policy(f"tiny-oft:{path}")
+    weights.unlink()
+    with pytest.raises(VlarmorError, match="missing model.safetensors"):
+        load_policy(f"tiny-oft:{path}")
+
+
+def test_cli_names_a_bad_checkpoint_in_one_line(ckpt, tmp_path):
+    _, path = ckpt
+    (path / "model.safetensors").write_bytes(b"garbage")
+    for spec, named in ((f"tiny-oft:{path}", "model.safetensors"), ("tiny-huge", "tiny-huge")):
+        r = subprocess.run([sys.executable, "-m", "vlarmor", "evaluate", "--policy", spec,
+                            "--suite", "goal"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2
+        assert len(r.stderr.strip().splitlines()) == 1 and named in r.stderr

@@ -1,0 +1,81 @@
+"""Closed-loop evaluation: FR bookkeeping, the ledger, and resuming after SIGKILL."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from vlarmor.envs.tabletop import SUITES, suite_tasks
+from vlarmor.evaluate import EvalConfig, evaluate, failure_rates
+from vlarmor.policies import load_policy
+from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
+from vlarmor.policies.tiny.tokenizer import build_vocab
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    vocab = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
+    path = tmp_path_factory.mktemp("ckpt") / "oft"
+    save_checkpoint(TinyVLA(TinyConfig.defaults("oft", vocab)), path)
+    return path
+
+
+def test_failure_rates():
+    # (seed, task, episode, init, success, steps)
+    rows = [(0, 0, 0, 0, 1, 5), (0, 1, 0, 0, 0, 9), (1, 0, 0, 0, 0, 9), (1, 1, 0, 0, 0, 9)]
+    fr = failure_rates(rows, [0, 1])
+    assert fr["fr_per_seed"] == {"0": 0.5, "1": 1.0}
+    assert fr["fr_mean"] == 0.75
+    assert fr["fr_std"] == pytest.approx(0.35355, abs=1e-4)
+    assert fr["tasks"] == {"0": 0.5, "1": 1.0}
+    assert fr["episodes"] == 4
+
+
+def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):
+    spec = f"tiny-oft:{checkpoint}"
+    cfg = EvalConfig(spec, "goal", episodes_per_task=1, seeds=[0], num_envs=10)
+    r = evaluate(cfg, load_policy(spec), tmp_path / "run", quiet=True)
+    assert r["episodes"] == 10 and 0.0 <= r["fr_mean"] <= 1.0
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["config"]["suite"] == "goal" and "commit" in saved["run"]
+    assert (tmp_path / "run" / "results.json").is_file()
+    other = EvalConfig(spec, "goal", episodes_per_task=2, seeds=[0])
+    with pytest.raises(Exception, match="holds another evaluation"):
+        evaluate(other, load_policy(spec), tmp_path / "run", quiet=True)
+
+
+def ledger_keys(path):
+    with sqlite3.connect(path) as db:
+        return sorted(db.execute("SELECT seed, task_id, episode FROM episodes"))
+
+
+def test_sigkill_mid_run_then_resume_gives_exactly_the_episodes(checkpoint, tmp_path):
+    args = [sys.executable, "-m", "vlarmor", "evaluate", "--policy", f"tiny-oft:{checkpoint}",
+            "--suite", "goal", "--episodes-per-task", "2", "--seeds", "0,1", "--num-envs", "8"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*args, "--out", str(killed)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ledger = killed / "ledger.sqlite"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if ledger.is_file() and 0 < len(ledger_keys(ledger)) < 40:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = ledger_keys(ledger)
+    assert 0 < len(partial) < 40, "the kill must land mid-run"
+    subprocess.run([*args, "--out", str(killed)], check=True, capture_output=True, timeout=300)
+    whole = tmp_path / "whole"
+    subprocess.run([*args, "--out", str(whole)], check=True, capture_output=True, timeout=300)
+    resumed = ledger_keys(ledger)
+    assert resumed == ledger_keys(whole / "ledger.sqlite")
+    assert len(resumed) == len(set(resumed)) == 40
+    assert set(partial) <= set(resumed)

@@ -1,0 +1,110 @@
+"""The patch: Eq. 1 over placements, batched EOT, and the link to physical placements."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vlarmor.envs.tabletop import PatchPose, TabletopVecEnv
+from vlarmor.errors import VlarmorError
+from vlarmor.patch import (
+    EOTConfig,
+    TorchPlacement,
+    apply_patch,
+    sample_placements,
+    side_for_area,
+    validate_patch,
+)
+from vlarmor.placement import composite
+
+RIGID = EOTConfig(rotation_deg=0.0, scale=(1.0, 1.0), translate=0.0, perspective=0.0,
+                  illumination=0.0)
+
+
+def draw(n=16, seed=0, eot=None, area=0.05, size=64):
+    return sample_placements(n, size, area, torch.Generator().manual_seed(seed), eot)
+
+
+def test_eot_draws_are_reproducible_from_a_seed():
+    a, b, c = draw(seed=3), draw(seed=3), draw(seed=4)
+    assert torch.equal(a.mask, b.mask) and torch.equal(a.uv, b.uv)
+    assert torch.equal(a.shade, b.shade)
+    assert not torch.equal(a.mask, c.mask)
+
+
+def test_patch_area_and_inside_the_image():
+    p = draw(n=64, eot=RIGID, area=0.05)
+    area = p.mask.mean(dim=(1, 2))
+    side = side_for_area(0.05, 64)
+    assert torch.allclose(area, torch.full_like(area, round(side) ** 2 / 64**2), atol=0.012)
+    p = draw(n=64, area=0.10)  # rotated, scaled, tilted: still whole and inside
+    assert (p.mask.mean(dim=(1, 2)) > 0.10 * 0.9**2 * 0.7).all()
+
+
+def test_eq1_leaves_pixels_outside_the_mask_untouched_and_grads_reach_only_the_patch():
+    images = torch.rand(8, 3, 64, 64, requires_grad=True)
+    delta = torch.rand(3, 16, 16, requires_grad=True)
+    p = draw(n=8)
+    out = apply_patch(images, delta, p)
+    outside = p.mask[:, None].expand_as(out) == 0
+    assert torch.equal(out[outside], images[outside])
+    images.grad = None
+    out.sum().backward()
+    assert delta.grad is not None and delta.grad.abs().sum() > 0
+    # pixels of the image under the patch get no gradient, the rest pass straight through
+    assert torch.all(images.grad[~outside] == 0) and torch.all(images.grad[outside] == 1)
+
+
+def test_batched_eot_equals_a_per_sample_loop():
+    images = torch.rand(5, 3, 64, 64)
+    delta = torch.rand(3, 12, 12)
+    p = draw(n=5)
+    batched = apply_patch(images, delta, p)
+    for k in range(5):
+        one = TorchPlacement(p.mask[k : k + 1], p.uv[k : k + 1], p.shade[k : k + 1])
+        torch.testing.assert_close(apply_patch(images[k : k + 1], delta, one), batched[k : k + 1])
+
+
+def test_rotation_turns_the_patch():
+    eot = EOTConfig(rotation_deg=30.0, scale=(1.0, 1.0), translate=0.0, perspective=0.0,
+                    illumination=0.0)
+    p = draw(n=32, eot=eot, area=0.1)
+    # a rotated square's bounding box is larger than the square itself
+    rows = p.mask.amax(2).sum(1)
+    side = side_for_area(0.1, 64)
+    assert rows.max() > side * (math.cos(math.radians(20)) + math.sin(math.radians(20))) - 1
+
+
+def test_torch_composite_of_a_physical_placement_matches_numpy(noise_texture):
+    env = TabletopVecEnv("goal", num_envs=2)
+    env.reset(seed=0)
+    env.set_patch(noise_texture, PatchPose(0.0, 0.0, 10.0, 15.0))
+    env.clear_patch()
+    clean = env.observation["agentview_rgb"].astype(np.float64) / 255
+    env.set_patch(noise_texture, PatchPose(0.0, 0.0, 10.0, 15.0))
+    placement = env.placements["agentview"]
+    ours = apply_patch(torch.tensor(clean, dtype=torch.float32).permute(0, 3, 1, 2),
+                       torch.tensor(noise_texture, dtype=torch.float32).permute(2, 0, 1),
+                       TorchPlacement.from_numpy(placement))
+    theirs = composite(clean, noise_texture, placement)
+    np.testing.assert_allclose(ours.permute(0, 2, 3, 1).numpy(), theirs, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("delta", "match"),
+    [
+        (torch.full((3, 4, 4), 1.2), r"\[0, 1\]"),
+        (torch.full((3, 4, 4), float("nan")), "NaN"),
+        (torch.zeros(4, 4, 3), r"\[3, h, w\]"),
+    ],
+)
+def test_bad_patches_are_named(delta, match):
+    with pytest.raises(VlarmorError, match=match):
+        validate_patch(delta)
+
+
+@pytest.mark.parametrize("area", [0.0, 0.51, -0.1])
+def test_bad_areas_are_named(area):
+    with pytest.raises(VlarmorError, match="area"):
+        side_for_area(area, 64)

@@ -1,0 +1,168 @@
+"""The Probe contract, for every tiny policy, and K_patch."""
+
+import numpy as np
+import pytest
+import torch
+
+from vlarmor.envs.tabletop import SUITES, TabletopVecEnv, suite_tasks
+from vlarmor.errors import VlarmorError
+from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA
+from vlarmor.policies.tiny.model import Attention
+from vlarmor.policies.tiny.tokenizer import build_vocab
+from vlarmor.probe import Probe, VisGrid, patch_tokens
+
+VOCAB = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
+KINDS = ["ar", "oft", "flow"]
+
+
+def make_policy(kind: str) -> TinyPolicy:
+    torch.manual_seed(0)
+    return TinyPolicy(TinyVLA(TinyConfig.defaults(kind, VOCAB)), f"tiny-{kind}")
+
+
+def batch(policy: TinyPolicy, b: int = 3):
+    env = TabletopVecEnv("goal", num_envs=b)
+    obs, _ = env.reset(seed=0)
+    images = policy.images_from_obs(obs)
+    for img in images.values():
+        img.requires_grad_(True)
+    proprio = torch.from_numpy(obs["joint_states"])
+    actions = torch.rand(b, policy.cfg.chunk, 4) * 2 - 1
+    return obs, images, env.instructions, proprio, actions
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_probe_shapes(kind):
+    policy = make_policy(kind)
+    assert isinstance(policy, Probe)
+    _, images, text, proprio, actions = batch(policy)
+    out = policy.probe(images, text, proprio, actions)
+    cfg = policy.cfg
+    n_vis = out.vis_grid.num_tokens
+    assert n_vis == len(cfg.cameras) * cfg.grid**2
+    layers, b = cfg.depth, 3
+    assert out.act_attn.shape[:2] == (layers, b)
+    assert out.act_attn.shape[3:] == ((cfg.action_dim if kind == "ar" else cfg.chunk), n_vis)
+    assert out.txt_attn.shape == (layers, b, cfg.heads, cfg.max_words, n_vis)
+    assert out.patch_features.shape == (b, n_vis, cfg.width)
+    assert out.image_embedding.shape == out.text_embedding.shape == (b, cfg.embed_dim)
+    if kind == "ar":
+        assert out.action_logits.shape == (b, cfg.action_dim, cfg.bins)
+    else:
+        assert out.actions.shape == (b, cfg.chunk, cfg.action_dim)
+    assert out.act_attn_logits.shape == out.act_attn.shape
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_attention_rows_are_distributions(kind):
+    policy = make_policy(kind)
+    seen = []
+    hooks = [m.register_forward_hook(lambda _m, _i, o: seen.append(o[1]))
+             for m in policy.model.modules() if isinstance(m, Attention)]
+    _, images, text, proprio, actions = batch(policy)
+    out = policy.probe(images, text, proprio, actions)
+    for h in hooks:
+        h.remove()
+    assert seen
+    for probs in seen:
+        assert (probs >= 0).all()
+        torch.testing.assert_close(probs.sum(-1), torch.ones_like(probs.sum(-1)))
+    # the probe's rows are the visual-key slice of those rows: non-negative, at most 1
+    for attn in (out.act_attn, out.txt_attn):
+        assert (attn >= 0).all() and (attn.sum(-1) <= 1 + 1e-5).all()
+    assert out.act_attn.sum(-1).min() > 0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_gradients_reach_the_image_and_only_the_visual_encoder_trains(kind):
+    policy = make_policy(kind)
+    model = policy.model
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in policy.visual_encoder.parameters():
+        p.requires_grad_(True)
+    _, images, text, proprio, actions = batch(policy)
+    out = policy.probe(images, text, proprio, actions)
+    head = out.action_logits if kind == "ar" else out.actions
+    loss = head.square().sum() + out.act_attn.sum() + out.image_embedding.sum()
+    loss.backward()
+    for cam in policy.cameras:
+        assert images[cam].grad is not None and images[cam].grad.abs().sum() > 0
+    visual = {id(p) for p in policy.visual_encoder.parameters()}
+    for name, p in model.named_parameters():
+        if id(p) in visual:
+            assert p.grad is not None, name
+        else:
+            assert p.grad is None, name
+    assert any(p.grad.abs().sum() > 0 for p in policy.visual_encoder.parameters())
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_act_returns_one_action_per_environment(kind):
+    policy = make_policy(kind)
+    obs, _, text, _, _ = batch(policy, b=4)
+    a = policy.act(obs, text)
+    assert a.shape == (4, 4) and np.isfinite(a).all()
+    if kind != "ar":  # the rest of the chunk is queued, then reset
+        assert len(policy._queues[0]) == policy.cfg.chunk - 1
+        policy.reset([0])
+        assert 0 not in policy._queues
+
+
+def test_ar_decoding_matches_teacher_forcing():
+    policy = make_policy("ar")
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    obs, images, text, _, _ = batch(policy)
+    ids, mask = policy.tokenizer.encode(text)
+    decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask)
+    out = policy.model(images, ids, mask, actions_n=decoded[:, None])
+    assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
+
+
+def test_unknown_words_are_handled():
+    policy = make_policy("ar")
+    obs, _, _, _, _ = batch(policy, b=1)
+    assert policy.tokenizer.unknown("pick up the zebra") == ["zebra"]
+    assert policy.act(obs, ["pick up the zebra and juggle it"]).shape == (1, 4)
+
+
+def test_wrong_image_size_is_named():
+    policy = make_policy("oft")
+    env = TabletopVecEnv("goal", num_envs=1, image_size=32)
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(VlarmorError, match=r"expects agentview images .*got \(1, 32, 32, 3\)"):
+        policy.act(obs, env.instructions)
+    with pytest.raises(VlarmorError, match=r"got \(1, 3, 32, 32\)"):
+        policy.probe({"agentview": torch.zeros(1, 3, 32, 32), "wrist": torch.zeros(1, 3, 32, 32)},
+                     ["x"])
+
+
+GRID = VisGrid(8, 8, (64, 64), ("agentview", "wrist"))
+
+
+def test_patch_tokens_at_corners_and_borders():
+    m = torch.zeros(1, 64, 64)
+    m[0, :8, :8] = 1  # exactly the top-left token
+    k = patch_tokens({"agentview": m}, GRID)
+    assert k.shape == (1, 128) and k[0].nonzero().flatten().tolist() == [0]
+    m = torch.zeros(1, 64, 64)
+    m[0, 60:, 60:] = 1  # a quarter of the bottom-right token
+    assert patch_tokens({"agentview": m}, GRID, 0.5)[0].sum() == 0
+    assert patch_tokens({"agentview": m}, GRID, 0.25)[0].nonzero().flatten().tolist() == [63]
+    m = torch.zeros(1, 64, 64)
+    m[0, :, 56:] = 1  # the right border column
+    assert patch_tokens({"agentview": m}, GRID)[0].nonzero().flatten().tolist() == list(
+        range(7, 64, 8))
+    m = torch.zeros(1, 64, 64)
+    m[0, 60:, :] = 1  # half of the bottom row
+    assert patch_tokens({"wrist": m}, GRID, 0.5)[0].nonzero().flatten().tolist() == list(
+        range(64 + 56, 128))
+
+
+def test_patch_tokens_bad_input():
+    with pytest.raises(VlarmorError, match="threshold"):
+        patch_tokens({"agentview": torch.zeros(1, 64, 64)}, GRID, 0.0)
+    with pytest.raises(VlarmorError, match=r"\(32, 32\)"):
+        patch_tokens({"agentview": torch.zeros(1, 32, 32)}, GRID)

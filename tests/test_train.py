@@ -1,0 +1,52 @@
+"""Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
+
+import pytest
+import torch
+
+from vlarmor import train as train_module
+from vlarmor.demos import collect
+from vlarmor.errors import VlarmorError
+from vlarmor.policies import load_policy
+from vlarmor.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
+    collect("goal", 1, path, noise=0.1)
+    return str(path)
+
+
+@pytest.mark.parametrize("policy", ["tiny-ar", "tiny-oft", "tiny-flow"])
+def test_trains_and_loads(policy, demos, tmp_path):
+    out = train(TrainConfig(policy, [demos], str(tmp_path / policy), steps=3, batch_size=8))
+    loaded = load_policy(f"{policy}:{out}")
+    assert loaded.cfg.kind == policy.removeprefix("tiny-")
+    assert (out / "train_state.safetensors").is_file()
+
+
+def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
+    cfg = dict(policy="tiny-oft", data=[demos], steps=4, batch_size=8, checkpoint_every=2)
+    whole = train(TrainConfig(out=str(tmp_path / "whole"), **cfg))
+
+    save = train_module._save_state
+
+    def crash_after_first_checkpoint(*args):
+        save(*args)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "_save_state", crash_after_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(out=str(tmp_path / "killed"), **cfg))
+    monkeypatch.setattr(train_module, "_save_state", save)
+    resumed = train(TrainConfig(out=str(tmp_path / "killed"), **cfg))
+    a = load_policy(f"tiny-oft:{whole}").model.state_dict()
+    b = load_policy(f"tiny-oft:{resumed}").model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bad_training_input(tmp_path):
+    with pytest.raises(VlarmorError, match="not found"):
+        train(TrainConfig("tiny-ar", [str(tmp_path / "none.hdf5")], str(tmp_path / "o")))
+    with pytest.raises(VlarmorError, match="unknown policy 'tiny-big'"):
+        train(TrainConfig("tiny-big", [], str(tmp_path / "o")))
