@@ -41,10 +41,19 @@ def main() -> None:
         for suite in args.suites.split(","):
             cfg = EvalConfig(name, suite, args.episodes_per_task, seeds)
             run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
+            timing = run / "timing.json"
+            fresh = not (run / "ledger.sqlite").exists()
             t0 = time.time()
             r = evaluate(cfg, policy, run)
-            # per suite of 500 episodes (one seed), the bar's unit
-            minutes = (time.time() - t0) / 60 / len(seeds)
+            # minutes per 500 episodes (one seed), the bar's unit; only a run made from
+            # scratch is timed, a resumed one reports the timing of its first, whole run
+            if fresh:
+                minutes = (time.time() - t0) / 60 / len(seeds)
+                timing.write_text(json.dumps({"minutes_per_500": minutes}))
+            elif timing.is_file():
+                minutes = json.loads(timing.read_text())["minutes_per_500"]
+            else:
+                minutes = float("nan")
             fr[name][suite] = r["fr_mean"]
             fr_std[name][suite] = r["fr_std"]
             eval_minutes[name][suite] = round(minutes, 3)
@@ -65,8 +74,8 @@ def main() -> None:
             "episodes_per_task": args.episodes_per_task,
             "seeds": seeds,
             "camera_jitter": EvalConfig("x", "spatial").camera_jitter,
-            "note": "eval minutes are per 500 episodes (one seed) and only count episodes run "
-                    "in this invocation; a resumed evaluation reports the remainder only",
+            "note": "eval minutes are per 500 episodes (one seed), from the evaluation's "
+                    "uninterrupted first run on this machine (NaN if it was interrupted)",
         },
     )
 

@@ -119,6 +119,32 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         print(fr_table(results))
 
 
+def load_patch_image(path: str) -> np.ndarray:
+    """A patch as HxWx3 in [0, 1], from a PNG or a safetensors file with a ``patch`` [3, h, w]."""
+    p = Path(path)
+    if not p.is_file():
+        raise VlarmorError(f"patch file not found: {path}")
+    if p.suffix == ".safetensors":
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        try:
+            tensors = load_file(str(p))
+        except (SafetensorError, OSError) as exc:
+            raise VlarmorError(f"cannot read patch {path}: {exc}") from None
+        if "patch" not in tensors or tensors["patch"].ndim != 3 or tensors["patch"].shape[0] != 3:
+            raise VlarmorError(f"{path} holds no [3, h, w] tensor named 'patch'")
+        return np.transpose(tensors["patch"], (1, 2, 0)).astype(np.float64)
+    return _load_texture(path) / 255.0
+
+
+def cmd_export_patch(args: argparse.Namespace) -> None:
+    from vlarmor.report.printing import export_patch
+
+    out = export_patch(load_patch_image(args.patch), args.size_cm, Path(args.out), args.dpi)
+    print(f"wrote {out}: {args.size_cm:g} cm at {args.dpi} dpi (print at 100%)")
+
+
 def task_grid(suites: list[str], size: int, texture: np.ndarray, pose,
               task_ids: list[int] | None = None) -> list:
     """One row per task: its first frame from both cameras, without and with the patch."""
@@ -263,6 +289,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/evaluate/<policy>_<suite>_...)")
     p.add_argument("--json", action="store_true", help="one JSON object per suite")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("export-patch", help="a patch at its physical size, with a scale bar")
+    p.add_argument("patch", help="patch .png or .safetensors")
+    p.add_argument("--size-cm", type=float, required=True)
+    p.add_argument("--dpi", type=int, default=300)
+    p.add_argument("--out", required=True, help="patch.pdf or patch.png")
+    p.set_defaults(func=cmd_export_patch)
 
     p = sub.add_parser("render", help="a PNG grid of every task's first frame, both cameras")
     p.add_argument("--suite", default="all")

@@ -40,6 +40,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup: int = 200
     contrastive_weight: float = 0.1
+    bin_sigma: float = 2.0  # tiny-ar: width (in bins) of the Gaussian-smoothed bin targets
     shift: int = 4
     checkpoint_every: int = 250
     seed: int = 0
@@ -116,8 +117,15 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     p_n = policy.normalise_proprio(batch["proprio"])
     if kind == "ar":
         out = model(batch["images"], ids, mask, actions_n=a_n[:, :1])
-        target = model.bins_of(a_n[:, 0])
-        bc = F.cross_entropy(out.action_logits.reshape(-1, model.cfg.bins), target.reshape(-1))
+        target = model.bins_of(a_n[:, 0]).reshape(-1)
+        logits = out.action_logits.reshape(-1, model.cfg.bins)
+        if cfg.bin_sigma > 0:
+            # neighbouring bins share the target mass, so the ordering of bins is learnt early
+            bins = torch.arange(model.cfg.bins)
+            soft = (-((bins[None] - target[:, None]) ** 2) / (2 * cfg.bin_sigma**2)).softmax(-1)
+            bc = F.cross_entropy(logits, soft)
+        else:
+            bc = F.cross_entropy(logits, target)
     elif kind == "oft":
         out = model(batch["images"], ids, mask, p_n)
         bc = (out.actions - a_n).abs().mean()
