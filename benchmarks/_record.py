@@ -45,7 +45,9 @@ def machine() -> dict:
 
 def record(name: str, metrics: dict, details: dict | None = None) -> Path:
     """Write ``benchmarks/results/NAME.json`` and return its path."""
-    dirty = bool(_git("status", "--porcelain", "--", "src", "benchmarks"))
+    # uncommitted code would make the commit a lie; other result files do not count
+    dirty = bool(_git("status", "--porcelain", "--", "src", "benchmarks",
+                      ":!benchmarks/results"))
     result = {
         "name": name,
         "command": "python " + " ".join([os.path.relpath(sys.argv[0]), *sys.argv[1:]]),
