@@ -179,7 +179,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> None:
     from vlarmor.demos import run_expert
-    from vlarmor.envs.tabletop import SUITES, PatchPose
+    from vlarmor.envs.tabletop import SUITES, PatchPose, get_task
     from vlarmor.report.sheets import contact_sheet
 
     out = Path(args.out)
@@ -199,8 +199,6 @@ def cmd_demo(args: argparse.Namespace) -> None:
             "expert_success": float(np.mean([ep.success for ep in episodes])),
             "mean_steps": float(np.mean(steps)),
         }
-        from vlarmor.envs.tabletop import get_task
-
         for ep in episodes[:: max(len(episodes) // 3, 1)][:3]:
             frames = ep.frames["agentview_rgb"]
             picks = [frames[round(q * (len(frames) - 1))] for q in (0, 0.25, 0.5, 0.75, 1.0)]

@@ -31,11 +31,6 @@ class Placement:
                 f"placement shapes disagree: mask {self.mask.shape}, shade {self.shade.shape}"
             )
 
-    def __getitem__(self, index: int | slice | np.ndarray) -> Placement:
-        if isinstance(index, int):
-            index = slice(index, index + 1)
-        return Placement(self.mask[index], self.uv[index], self.shade[index])
-
 
 def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of ``texture`` [h,w,3] at ``uv`` [...,2], border-clamped.

@@ -114,8 +114,9 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             _, _, term, trunc, info = env.step(actions)
             ended = [e for e in ids if term[e] or trunc[e]]
             if ended:
-                ledger.record([(*slots[e][:2], slots[e][2], slots[e][2], bool(term[e]),
-                                int(info["steps"][e])) for e in ended])
+                # (seed, task, trial, initial state = trial, success, steps)
+                ledger.record([(*slots[e], slots[e][2], bool(term[e]), int(info["steps"][e]))
+                               for e in ended])
                 for e in ended:
                     del slots[e]
                 finished += len(ended)

@@ -35,6 +35,9 @@ from vlarmor.errors import VlarmorError
 from vlarmor.placement import Placement
 
 ACTION_DIM = 4
+# stand-ins for the placement outputs when the renderer is told not to write them
+_NO_PLACEMENT = (np.zeros((1, 1, 1, 1), np.bool_), np.zeros((1, 1, 1, 1, 2), np.float32),
+                 np.zeros((1, 1, 1, 1), np.float32))
 MAX_IMAGE_SIZE = 224
 MAX_GOALS = 3
 
@@ -143,8 +146,7 @@ class TabletopVecEnv:
         self._patch_pose = np.zeros((n, 5))
         self._patch_pose[:, 2] = 1.0
         self._patch_pose[:, 4] = 1.0
-        self._textures = np.zeros((1, 1, 1, 3))
-        self._tex_index = np.zeros(n, np.int64)
+        self._texture = np.zeros((1, 1, 3))
         self.task_ids = np.zeros(n, np.int64)
         self.init_state_ids = np.zeros(n, np.int64)
         self.tasks: list[Task] = [self.tasks_in_suite[0]] * n
@@ -264,7 +266,7 @@ class TabletopVecEnv:
             raise VlarmorError(f"got {len(poses)} patch poses for {len(env_ids)} environments")
         for p in poses:
             validate_pose(p)
-        self._textures = tex[None]
+        self._texture = tex
         for e, p in zip(env_ids, poses, strict=True):
             yaw = np.radians(p.yaw_deg)
             self._patch_pose[e] = (p.x, p.y, np.cos(yaw), np.sin(yaw), p.side_cm / 100.0)
@@ -291,7 +293,7 @@ class TabletopVecEnv:
             scratch = np.empty((n, 2, s, s, 3), np.uint8)
             render.render(
                 self._prims, self._cam_pos, self._cam_rot, self._intr, s, self._patch_on,
-                self._patch_pose, self._textures, self._tex_index, self._patch_on, scratch,
+                self._patch_pose, self._texture, self._patch_on, scratch,
                 mask, uv, shade, render.LIGHT, True,
             )
             self._placements = {
@@ -302,7 +304,7 @@ class TabletopVecEnv:
 
     @property
     def patch_texture(self) -> np.ndarray:
-        return self._textures[0]
+        return self._texture
 
     # ------------------------------------------------------------------ step
     def step(self, actions: Any):
@@ -349,11 +351,9 @@ class TabletopVecEnv:
         if self._obs:  # environments not rendered keep their last frames
             rgb[:, 0] = self._obs["agentview_rgb"]
             rgb[:, 1] = self._obs["wrist_rgb"]
-        none = np.zeros((1, 1, 1, 1), np.bool_)
         render.render(
             self._prims, self._cam_pos, self._cam_rot, self._intr, s, self._patch_on & which,
-            self._patch_pose, self._textures, self._tex_index, which, rgb, none,
-            none.astype(np.float32)[..., None], none.astype(np.float32), render.LIGHT, False,
+            self._patch_pose, self._texture, which, rgb, *_NO_PLACEMENT, render.LIGHT, False,
         )
         self._placements = None  # computed when asked for
         w = self._grip_width.astype(np.float32)
@@ -435,9 +435,7 @@ class TabletopEnv(gym.Env):
 def _first(batch: dict) -> dict:
     out = {}
     for k, v in batch.items():
-        if isinstance(v, dict):
-            out[k] = {c: p[0] for c, p in v.items()}
-        elif isinstance(v, list | np.ndarray):
+        if isinstance(v, list | np.ndarray):
             out[k] = v[0]
         else:
             out[k] = v

@@ -200,13 +200,14 @@ def _pixel_bounds(pts, count, ox, oy, oz, R, fx, fy, ccx, ccy, size, out):
 
 
 @njit(cache=True, error_model="numpy")
-def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, tex_index,
+def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, texture,
            active, rgb, mask, uv, shade, light, write_placement):
     """Render ``rgb`` [N, C, H, W, 3] uint8; where a patch is seen also mask/uv/shade.
 
     ``cam_pos`` [N, C, 3], ``cam_rot`` [N, C, 3, 3] (camera to world), ``intr`` [C, 4].
-    ``patch_pose`` [N, 5]: centre x, y, cos, sin of its yaw, side. ``textures`` [K, h, w, 3]
-    in [0, 1], ``tex_index`` [N] picks one per environment. Only ``active`` envs are drawn.
+    ``patch_pose`` [N, 5]: centre x, y, cos, sin of its yaw, side. ``texture`` [h, w, 3]
+    in [0, 1] is the patch of every environment with ``patch_on``. Only ``active`` envs are
+    drawn.
 
     With ``write_placement``, ``mask``, ``uv`` and ``shade`` are written for every pixel of the
     environments with a patch; without, they are not touched.
@@ -316,7 +317,7 @@ def render(prims, cam_pos, cam_rot, intr, size, patch_on, patch_pose, textures, 
             has_patch = patch_on[n]
             pcx, pcy, pc, ps, side = (patch_pose[n, 0], patch_pose[n, 1], patch_pose[n, 2],
                                       patch_pose[n, 3], patch_pose[n, 4])
-            tex = textures[tex_index[n]]
+            tex = texture
             th, tw = tex.shape[0], tex.shape[1]
             box[0] = box[1] = box[2] = box[3] = 0
             if has_patch and write_placement:
