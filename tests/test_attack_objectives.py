@@ -37,3 +37,55 @@ def test_misalignment_loss_by_hand():
     # |0 - 1| and |cos45 - 1|
     expected = (1.0 + (1 - math.sqrt(0.5))) / 2
     assert math.isclose(misalignment_loss(adv, clean, text).item(), expected, rel_tol=1e-6)
+
+
+def test_expected_actions_are_the_probability_weighted_bin_centres():
+    from vlarmor.attacks.objectives import expected_actions
+
+    logits = torch.full((1, 2, 4), -1e9)
+    logits[0, 0, 0] = 0.0  # all mass on bin 0, centre -0.75
+    logits[0, 1, 1:3] = 0.0  # half on bin 1 (-0.25), half on bin 2 (0.25)
+    assert torch.allclose(expected_actions(logits), torch.tensor([[-0.75, 0.0]]))
+
+
+def test_uada_loss_is_lowest_at_the_opposite_extreme():
+    from vlarmor.attacks.objectives import uada_loss
+
+    gt = torch.tensor([[0.5, -0.2]])
+    ce = torch.tensor(4.0)
+    opposite = uada_loss(torch.tensor([[-1.0, 1.0]]), gt, ce)
+    assert math.isclose(opposite.item(), 1 / (4.0 + 1e-3), rel_tol=1e-6)
+    same = uada_loss(gt.clone(), gt, ce)
+    # (0.5 - -1)^2 / 4 and (-0.2 - 1)^2 / 4, averaged
+    assert math.isclose(same.item() - opposite.item(), (1.5**2 + 1.2**2) / 8, rel_tol=1e-5)
+    assert uada_loss(gt, gt, torch.tensor(0.1)) > same  # a likely ground truth costs more
+
+
+def test_upa_loss_by_hand():
+    from vlarmor.attacks.objectives import upa_loss
+
+    gt = torch.tensor([[0.5, 0.0, 0.0]])
+    pred = torch.tensor([[-0.5, 0.0, 0.0]])  # opposite direction: cosine -1
+    # distance |−0.5 − 0.5| / max(0.5, 1.5) = 2/3
+    expected = 0.5 * 0.0 + 0.5 / (2 / 3 + 1e-3)
+    assert math.isclose(upa_loss(pred, gt).item(), expected, rel_tol=1e-6)
+    assert upa_loss(gt.clone(), gt) > upa_loss(pred, gt)
+
+
+def test_edpa_repulsion_loss_is_minus_token_infonce():
+    from vlarmor.attacks.objectives import edpa_repulsion_loss
+
+    clean = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])
+    same = edpa_repulsion_loss(clean.clone(), clean, tau=0.5)
+    # each token matches its own clean token: -(-log(e^2 / (e^2 + 1)))
+    assert math.isclose(same.item(), math.log(math.exp(2) / (math.exp(2) + 1)), rel_tol=1e-6)
+    swapped = edpa_repulsion_loss(clean.flip(1), clean, tau=0.5)
+    assert swapped < same  # tokens pushed onto each other's places score better
+
+
+def test_edpa_alignment_loss_is_the_image_text_cosine():
+    from vlarmor.attacks.objectives import edpa_alignment_loss
+
+    z = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+    t = torch.tensor([[2.0, 0.0], [0.0, 1.0]])
+    assert math.isclose(edpa_alignment_loss(z, t).item(), (1 + math.sqrt(0.5)) / 2, rel_tol=1e-6)

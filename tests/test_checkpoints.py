@@ -61,3 +61,26 @@ def test_cli_names_a_bad_checkpoint_in_one_line(ckpt, tmp_path):
                             "--suite", "goal"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2
         assert len(r.stderr.strip().splitlines()) == 1 and named in r.stderr
+
+
+def test_every_shipped_checkpoint_loads_and_acts():
+    from vlarmor.policies import CHECKPOINTS, FAMILIES
+
+    shipped = [name for name in FAMILIES if (CHECKPOINTS / name / "model.safetensors").is_file()]
+    assert "tiny-ar" in shipped
+    for name in shipped:
+        policy = load_policy(name)
+        size = policy.cfg.image_size
+        obs = {"agentview_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
+               "wrist_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
+               "joint_states": torch.zeros(2, 4).numpy()}
+        assert policy.act(obs, ["put the cube in the basket"] * 2).shape == (2, 4)
+
+
+def test_a_family_without_a_shipped_checkpoint_says_so():
+    from vlarmor.policies import CHECKPOINTS, FAMILIES
+
+    missing = [n for n in FAMILIES if not (CHECKPOINTS / n / "model.safetensors").is_file()]
+    for name in missing:
+        with pytest.raises(VlarmorError, match=f"no shipped checkpoint for {name}"):
+            load_policy(name)

@@ -79,3 +79,58 @@ def test_sigkill_mid_run_then_resume_gives_exactly_the_episodes(checkpoint, tmp_
     assert resumed == ledger_keys(whole / "ledger.sqlite")
     assert len(resumed) == len(set(resumed)) == 40
     assert set(partial) <= set(resumed)
+
+
+class _FirstFrames:
+    """A stand-in policy that records the first agentview frame of every episode and
+    stops nowhere (the gripper holds still)."""
+
+    image_size = 64
+
+    def __init__(self):
+        self.first: dict[str, list] = {}
+        self._new: set[int] = set()
+        self.seen: list = []
+
+    def reset(self, env_ids=None):
+        self._new |= set(env_ids or [])
+
+    def act(self, obs, instructions, env_ids=None):
+        import numpy as np
+
+        for i, e in enumerate(env_ids):
+            if e in self._new:
+                self.seen.append((instructions[i], obs["agentview_rgb"][i].copy()))
+        self._new -= set(env_ids)
+        return np.zeros((len(env_ids), 4))
+
+
+def test_a_digital_patch_is_held_per_episode_and_the_same_for_any_batching(tmp_path):
+    import numpy as np
+
+    from vlarmor.evaluate.rollout import texture_digest
+
+    texture = np.zeros((14, 14, 3))
+    texture[..., 1] = 1.0  # pure green: nothing in the scene is
+    runs = []
+    for num_envs in (10, 3):
+        policy = _FirstFrames()
+        cfg = EvalConfig("stand-in", "object", 1, [0], num_envs=num_envs, condition="green",
+                         patch_sha256=texture_digest(texture))
+        evaluate(cfg, policy, tmp_path / str(num_envs), quiet=True, patch=texture)
+        runs.append(sorted(policy.seen, key=lambda s: s[0]))
+    for (ta, a), (tb, b) in zip(*runs, strict=True):
+        assert ta == tb and np.array_equal(a, b)
+    # green lit by the EOT illumination gain
+    masks = [(f[..., 1] > 200) & (f[..., 0] < 10) & (f[..., 2] < 10) for _, f in runs[0]]
+    assert min(m.sum() for m in masks) > 100  # a 14 x 14 patch, rotated and scaled
+    positions = {tuple(np.argwhere(m).mean(0).round()) for m in masks}
+    assert len(positions) > 5  # placements differ between episodes
+
+
+def test_a_patch_must_match_its_digest(tmp_path):
+    import numpy as np
+
+    with pytest.raises(Exception, match="patch_sha256"):
+        evaluate(EvalConfig("stand-in", "object", 1, [0]), _FirstFrames(), tmp_path,
+                 patch=np.zeros((8, 8, 3)))

@@ -114,10 +114,11 @@ def test_ar_decoding_matches_teacher_forcing():
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    obs, images, text, _, _ = batch(policy)
+    obs, images, text, proprio, _ = batch(policy)
     ids, mask = policy.tokenizer.encode(text)
-    decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask)
-    out = policy.model(images, ids, mask, actions_n=decoded[:, None])
+    p_n = policy.normalise_proprio(proprio)
+    decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask, p_n)
+    out = policy.model(images, ids, mask, p_n, actions_n=decoded[:, None])
     assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
 
 

@@ -54,3 +54,26 @@ def test_expert_solves_every_task(suite):
     while env.step(expert.act())[4]["active"].any():
         pass
     assert env._success.all(), np.flatnonzero(~env._success)
+
+
+def test_perturbation_bursts_push_off_course_and_the_labels_correct_them():
+    env = TabletopVecEnv("object", num_envs=20)
+    env.reset(seed=1)
+    expert = ScriptedExpert(env, noise=0.0, seed=0, perturb=0.1)
+    steps = burst_steps = 0
+    while True:
+        actions, labels = expert.act_and_label()
+        off = np.abs(actions[:, :3] - labels[:, :3]).max(1) > 1e-9
+        burst_steps += int((off & env._active).sum())
+        steps += int(env._active.sum())
+        assert np.array_equal(actions[:, 3], labels[:, 3])  # the gripper follows the expert
+        if not env.step(actions)[4]["active"].any():
+            break
+    assert 0.1 < burst_steps / steps < 0.5
+    assert env._success.mean() >= 0.9
+
+
+def test_perturbation_rate_is_checked():
+    env = TabletopVecEnv("object", num_envs=1)
+    with pytest.raises(ValueError, match="perturbation rate"):
+        ScriptedExpert(env, perturb=1.5)

@@ -66,7 +66,7 @@ def cmd_data(args: argparse.Namespace) -> None:
         if args.suite == "all" or "," in args.suite:
             out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
         summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
-                          args.image_size, args.camera_jitter)
+                          args.image_size, args.camera_jitter, args.perturb)
         print(json.dumps(summary))
 
 
@@ -78,6 +78,30 @@ def cmd_train(args: argparse.Namespace) -> None:
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = train(cfg)
     print(f"wrote {out}")
+
+
+def cmd_attack(args: argparse.Namespace) -> None:
+    from vlarmor.attacks.optimise import AttackConfig, attack
+    from vlarmor.demos import collect
+
+    if args.placement != "digital":
+        raise VlarmorError("physical placements are not supported by `vlarmor attack` yet; "
+                           "use --placement digital")
+    if len(_suites(args.suite)) != 1:
+        raise VlarmorError(f"attack one suite at a time, got {args.suite!r}")
+    cfg = AttackConfig(args.method, args.policy, [], args.out, area=args.area,
+                       steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                       seed=args.seed)
+    cfg.data = [d for arg in args.data or [] for d in arg.split(",") if d]
+    if not cfg.data:
+        # the expert's demonstrations of the suite, made once and kept beside the patch
+        cache = Path(args.out).with_suffix("").parent / (
+            f"demos_{args.suite}_{args.episodes_per_task}_seed{args.seed}.hdf5")
+        if not cache.is_file():
+            print(json.dumps(collect(args.suite, args.episodes_per_task, cache, noise=0.1,
+                                     seed=args.seed, camera_jitter=0.01)), file=sys.stderr)
+        cfg.data = [str(cache)]
+    print(f"wrote {attack(cfg)}")
 
 
 def _seeds(arg: str) -> list[int]:
@@ -99,24 +123,44 @@ def fr_table(results: list[dict]) -> str:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from vlarmor.evaluate import EvalConfig, evaluate
+    from vlarmor.evaluate.rollout import texture_digest
     from vlarmor.policies import load_policy
 
+    if args.placement != "digital":
+        raise VlarmorError("physical placements are not supported by `vlarmor evaluate` yet; "
+                           "use --placement digital")
     policy = load_policy(args.policy)
+    texture, condition, digest = None, "clean", ""
+    if args.patch:
+        texture, condition = load_patch_image(args.patch), _patch_method(args.patch)
+        digest = texture_digest(texture)
     results = []
     for suite in _suites(args.suite):
         cfg = EvalConfig(args.policy, suite, args.episodes_per_task, _seeds(args.seeds),
-                         args.camera_jitter, args.num_envs)
+                         args.camera_jitter, args.num_envs, condition, digest)
         out = None
         if args.out:
             out = Path(args.out) / suite if args.suite == "all" or "," in args.suite \
                 else Path(args.out)
-        r = evaluate(cfg, policy, out)
+        r = evaluate(cfg, policy, out, patch=texture)
         results.append(r)
         if args.json:
             print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
                                                 "fr_std", "episodes", "tasks")}))
     if not args.json:
         print(fr_table(results))
+
+
+def _patch_method(path: str) -> str:
+    """The attack that made a patch (from its metadata), else the file's name."""
+    if path.endswith(".safetensors"):
+        from safetensors import safe_open
+
+        with safe_open(path, "np") as f:
+            meta = (f.metadata() or {}).get("vlarmor")
+        if meta:
+            return json.loads(meta).get("method", Path(path).stem)
+    return Path(path).stem
 
 
 def load_patch_image(path: str) -> np.ndarray:
@@ -259,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-task", type=int, default=50)
     p.add_argument("--out", required=True, help="output .hdf5 (per-suite files for 'all')")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
+    p.add_argument("--perturb", type=float, default=0.0,
+                   help="per-step probability of a burst of 2-5 steps in a random direction")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--camera-jitter", type=float, default=0.0,
@@ -286,7 +332,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--out", help="run directory (default: runs/evaluate/<policy>_<suite>_...)")
     p.add_argument("--json", action="store_true", help="one JSON object per suite")
+    p.add_argument("--patch", help="a patch (.safetensors from `vlarmor attack`, or a PNG)")
+    p.add_argument("--placement", default="digital",
+                   help="digital: pasted into the agentview frames at one EOT placement per "
+                        "episode, drawn from the episode seed (physical: not yet)")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("attack", help="optimise a patch against a policy (resumes from --out)")
+    p.add_argument("--method", required=True,
+                   help="agsd, agsd-attn, agsd-sem, uada, upa, edpa or random")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--suite", required=True, help="spatial, object, goal or long")
+    p.add_argument("--placement", default="digital", help="digital (physical: not yet)")
+    p.add_argument("--data", action="append",
+                   help="demonstration HDF5 file(s) (default: the expert's, made once)")
+    p.add_argument("--episodes-per-task", type=int, default=5,
+                   help="expert demonstrations per task when --data is not given")
+    p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=0.02, help="Adam step size (not EDPA's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="patch path: writes .safetensors, .png, .json")
+    p.set_defaults(func=cmd_attack)
 
     p = sub.add_parser("export-patch", help="a patch at its physical size, with a scale bar")
     p.add_argument("patch", help="patch .png or .safetensors")

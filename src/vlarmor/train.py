@@ -51,7 +51,7 @@ class Demos:
 
     def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-        actions, proprio, instructions, chunk_idx = [], [], [], []
+        actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -76,6 +76,7 @@ class Demos:
                     actions.append(g[label][:].astype(np.float32))
                     proprio.append(g["obs"]["joint_states"][:].astype(np.float32))
                     instructions += [str(text)] * n
+                    demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
                     chunk_idx.append(start + np.minimum(t[:, None] + np.arange(chunk), n - 1))
                     start += n
@@ -83,6 +84,7 @@ class Demos:
         self.actions = torch.from_numpy(np.concatenate(actions))
         self.proprio = torch.from_numpy(np.concatenate(proprio))
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
+        self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
@@ -116,7 +118,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     a_n = policy.normalise_actions(batch["actions"])
     p_n = policy.normalise_proprio(batch["proprio"])
     if kind == "ar":
-        out = model(batch["images"], ids, mask, actions_n=a_n[:, :1])
+        out = model(batch["images"], ids, mask, p_n, actions_n=a_n[:, :1])
         target = model.bins_of(a_n[:, 0]).reshape(-1)
         logits = out.action_logits.reshape(-1, model.cfg.bins)
         if cfg.bin_sigma > 0:

@@ -16,11 +16,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
 from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate.ledger import Ledger
+from vlarmor.patch import TorchPlacement, apply_patch, sample_placements, validate_patch
 from vlarmor.runinfo import run_record
 
 
@@ -33,6 +35,7 @@ class EvalConfig:
     camera_jitter: float = 0.01
     num_envs: int = 50
     condition: str = "clean"
+    patch_sha256: str = ""  # the digital patch's texture, when one is evaluated
 
     def key(self) -> str:
         """A short hash of everything that changes the outcomes (not num_envs)."""
@@ -64,8 +67,43 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
     }
 
 
-def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False) -> dict:
-    """Run (or resume) an evaluation into ``run_dir``; returns its results."""
+def texture_digest(texture: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(texture, np.float32).tobytes()).hexdigest()
+
+
+class DigitalPatch:
+    """A patch pasted into every agentview frame (Eq. 1) at one EOT placement per episode,
+    drawn from the episode seed and held for the episode: the same episode gets the same
+    placement whichever policy is evaluated."""
+
+    def __init__(self, texture: np.ndarray, image_size: int) -> None:
+        self.delta = torch.from_numpy(np.ascontiguousarray(texture, np.float32)).permute(2, 0, 1)
+        validate_patch(self.delta)
+        self.size = image_size
+        self.area = (self.delta.shape[1] / image_size) * (self.delta.shape[2] / image_size)
+        self.placements: dict[int, TorchPlacement] = {}
+
+    def start(self, env_id: int, seed: int) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        self.placements[env_id] = sample_placements(1, self.size, self.area, gen)
+
+    def apply(self, frames: np.ndarray, env_ids: list[int]) -> np.ndarray:
+        ps = [self.placements[e] for e in env_ids]
+        placement = TorchPlacement(torch.cat([p.mask for p in ps]),
+                                   torch.cat([p.uv for p in ps]),
+                                   torch.cat([p.shade for p in ps]))
+        images = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+        patched = apply_patch(images, self.delta, placement)
+        return (patched * 255).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+
+
+def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
+             patch: np.ndarray | None = None) -> dict:
+    """Run (or resume) an evaluation into ``run_dir``; returns its results. ``patch``, an
+    HxWx3 texture in [0, 1], is pasted digitally into the agentview frames."""
+    if (patch is None) != (not cfg.patch_sha256) or (
+            patch is not None and texture_digest(patch) != cfg.patch_sha256):
+        raise VlarmorError("the evaluation's patch_sha256 must be the given patch's digest")
     tasks = suite_tasks(cfg.suite)
     if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
@@ -94,6 +132,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
         env = TabletopVecEnv(cfg.suite, num_envs=min(cfg.num_envs, len(todo)),
                              image_size=policy.image_size, camera_jitter=cfg.camera_jitter)
         slots: dict[int, tuple[int, int, int]] = {}
+        digital = None if patch is None else DigitalPatch(patch, policy.image_size)
 
         def start(free: list[int]) -> None:
             batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
@@ -104,11 +143,16 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
                            [episode_seed(*ep) for _, ep in batch])
             policy.reset([e for e, _ in batch])
             slots.update(batch)
+            if digital is not None:
+                for e, ep in batch:
+                    digital.start(e, episode_seed(*ep))
 
         start(list(range(env.num_envs)))
         while slots:
             ids = sorted(slots)
             obs = {k: v[ids] for k, v in env.observation.items()}
+            if digital is not None:
+                obs["agentview_rgb"] = digital.apply(obs["agentview_rgb"], ids)
             actions = np.zeros((env.num_envs, 4))
             actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
             _, _, term, trunc, info = env.step(actions)

@@ -1,7 +1,10 @@
 """A scripted expert with privileged state: pick, carry, place, one goal after another.
 
 Closed loop: every step it re-reads the simulator state and heads for the current waypoint, so
-optional action noise (for more varied demonstrations) is corrected as it goes.
+optional action noise (for more varied demonstrations) is corrected as it goes. Two kinds of
+noise, both DART-style (the label stays the expert's command): small Gaussian jitter on every
+step, and occasional bursts of a few steps in one random direction, which take the gripper
+centimetres off the expert's path so that the demonstrations show how to come back.
 """
 
 from __future__ import annotations
@@ -20,11 +23,15 @@ MAX_CLOSE_STEPS = 8
 class ScriptedExpert:
     """Actions for every environment of a ``TabletopVecEnv``; ``reset(env_ids)`` after resets."""
 
-    def __init__(self, env: TabletopVecEnv, noise: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, env: TabletopVecEnv, noise: float = 0.0, seed: int = 0,
+                 perturb: float = 0.0) -> None:
         if not noise >= 0.0:
             raise ValueError(f"expert noise must be >= 0, got {noise!r}")
+        if not 0.0 <= perturb <= 1.0:
+            raise ValueError(f"expert perturbation rate must be in [0, 1], got {perturb!r}")
         self.env = env
         self.noise = float(noise)
+        self.perturb = float(perturb)
         self.rng = np.random.default_rng(seed)
         self._cat = scene.catalogue_arrays()
         n = env.num_envs
@@ -32,11 +39,14 @@ class ScriptedExpert:
         self.phase = np.zeros(n, np.int64)
         self.timer = np.zeros(n, np.int64)
         self.place = np.zeros((n, 3))  # target centre x, y and support height of the goal
+        self.burst_left = np.zeros(n, np.int64)
+        self.burst_dir = np.zeros((n, 3))
 
     def reset(self, env_ids=None) -> None:
         ids = range(self.env.num_envs) if env_ids is None else env_ids
         for e in ids:
             self.goal[e], self.phase[e], self.timer[e] = 0, APPROACH, 0
+            self.burst_left[e] = 0
 
     def act(self) -> np.ndarray:
         return self.act_and_label()[0]
@@ -51,6 +61,14 @@ class ScriptedExpert:
         actions = commands.copy()
         if self.noise > 0:
             actions[:, :3] += self.rng.normal(0.0, self.noise, (self.env.num_envs, 3))
+        if self.perturb > 0:
+            n = self.env.num_envs
+            start = (self.burst_left == 0) & (self.rng.random(n) < self.perturb)
+            self.burst_left[start] = self.rng.integers(2, 6, start.sum())
+            self.burst_dir[start] = self.rng.uniform(-1.0, 1.0, (start.sum(), 3))
+            on = self.burst_left > 0
+            actions[on, :3] = self.burst_dir[on]
+            self.burst_left[on] -= 1
         return np.clip(actions, -1.0, 1.0), np.clip(commands, -1.0, 1.0)
 
     # ----------------------------------------------------------------------------------

@@ -54,8 +54,7 @@ class TinyConfig:
 
     @classmethod
     def defaults(cls, kind: str, vocab: list[str]) -> TinyConfig:
-        """The shipped architectures: ar sees the agentview camera only (as OpenVLA does);
-        oft and flow see both cameras and the proprio state and predict chunks of 4."""
-        if kind == "ar":
-            return cls(kind, vocab)
-        return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=4)
+        """The shipped architectures: all three see both cameras and the proprio state (at 64
+        pixels the agentview alone cannot place the fingers within a grasp's tolerance); ar
+        predicts one action, oft and flow chunks of 4."""
+        return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=1 if kind == "ar" else 4)

@@ -1,8 +1,10 @@
 """The tiny VLA family: a small ViT, a word-level text embedding, a transformer backbone whose
 attention probabilities are returned per layer and head, and one of three action heads.
 
-- ``ar``   (OpenVLA-like): [BOS, vision, words, ACT, a_0 .. a_{A-2}] under a causal mask; the
-           positions ACT, a_0 .. a_{A-2} emit the A action tokens (256 bins each).
+- ``ar``   (OpenVLA-like): [BOS, vision, words, proprio, ACT, a_0 .. a_{A-2}] under a causal
+           mask; the positions ACT, a_0 .. a_{A-2} emit the A action tokens (256 bins each).
+           Unlike OpenVLA it reads the proprio state: at 64 pixels the gripper's height over an
+           object is below a pixel in the agentview image.
 - ``oft``  (OpenVLA-OFT-like): [vision, words, proprio, q_1 .. q_K]; the prefix is causal, the K
            empty action queries attend to everything and to each other (parallel decoding);
            an L1-trained regression head reads them, a chunk of K actions at once.
@@ -78,12 +80,25 @@ class Block(nn.Module):
         return x, probs, scores, h, (k, v)
 
 
+def conv_stem(patch_size: int, width: int) -> nn.Sequential:
+    """Stride-2 3x3 convolutions down to one token per ``patch_size`` square of pixels: a
+    convolutional stem in place of the single patchify layer, which lets a ViT trained from
+    scratch on a few hundred demonstrations localise small objects (Xiao et al., 2021)."""
+    layers: list[nn.Module] = []
+    channels, c_in = 32, 3
+    for _ in range(int(math.log2(patch_size)) - 1):
+        layers += [nn.Conv2d(c_in, channels, 3, 2, 1), nn.GroupNorm(8, channels), nn.GELU()]
+        c_in, channels = channels, 2 * channels
+    layers.append(nn.Conv2d(c_in, width, 3, 2, 1))
+    return nn.Sequential(*layers)
+
+
 class VisualEncoder(nn.Module):
     """A small ViT over patch tokens of each camera (shared weights, a camera embedding)."""
 
     def __init__(self, cfg: TinyConfig) -> None:
         super().__init__()
-        self.patch = nn.Conv2d(3, cfg.width, cfg.patch_size, cfg.patch_size)
+        self.patch = conv_stem(cfg.patch_size, cfg.width)
         self.pos = nn.Parameter(torch.randn(1, cfg.grid * cfg.grid, cfg.width) * 0.02)
         self.camera = nn.Parameter(torch.randn(len(cfg.cameras), 1, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.vit_depth))
@@ -120,11 +135,12 @@ class TinyVLA(nn.Module):
         self.text_embed = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, cfg.embed_dim))
         self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
         self.n_vis = len(cfg.cameras) * cfg.grid * cfg.grid
+        if cfg.kind != "flow":
+            self.proprio = nn.Linear(cfg.proprio_dim, w)
         if cfg.kind == "ar":
             self.action_tokens = nn.Embedding(cfg.action_dim * cfg.bins, w)
-            length = 1 + self.n_vis + cfg.max_words + cfg.action_dim
+            length = 1 + self.n_vis + cfg.max_words + 1 + cfg.action_dim
         elif cfg.kind == "oft":
-            self.proprio = nn.Linear(cfg.proprio_dim, w)
             self.queries = nn.Parameter(torch.zeros(1, cfg.chunk, w))  # empty action embeddings
             length = self.n_vis + cfg.max_words + 1 + cfg.chunk
         else:
@@ -197,9 +213,10 @@ class TinyVLA(nn.Module):
                 actions_n = torch.zeros(b, 1, cfg.action_dim, device=dev)
             offsets = torch.arange(cfg.action_dim - 1, device=dev) * cfg.bins
             prev = self.action_tokens(self.bins_of(actions_n[:, 0, :-1]) + offsets)
-            x = torch.cat([bos, vis, words, act, prev], 1)
+            prop = self.proprio(proprio_n).unsqueeze(1)
+            x = torch.cat([bos, vis, words, prop, act, prev], 1)
             key_ok = [torch.ones(b, 1, dtype=torch.bool, device=dev), *key_ok,
-                      torch.ones(b, cfg.action_dim, dtype=torch.bool, device=dev)]
+                      torch.ones(b, 1 + cfg.action_dim, dtype=torch.bool, device=dev)]
             bias = _causal(x.shape[1], dev)
             vis_slice = slice(1, 1 + n_vis)
             txt_slice = slice(1 + n_vis, 1 + n_vis + n_w)
@@ -271,7 +288,7 @@ class TinyVLA(nn.Module):
 
     @torch.no_grad()
     def decode_ar(self, images: dict[str, torch.Tensor], ids: torch.Tensor,
-                  word_mask: torch.Tensor) -> torch.Tensor:
+                  word_mask: torch.Tensor, proprio_n: torch.Tensor) -> torch.Tensor:
         """Greedy autoregressive decoding with a key/value cache: normalised actions [B, A]
         (bin centres). The same computation as ``forward`` with teacher forcing."""
         cfg = self.cfg
@@ -280,11 +297,12 @@ class TinyVLA(nn.Module):
         words, _ = self.text(ids, word_mask)
         bos = self.words.weight[2].expand(b, 1, -1)
         act = self.words.weight[3].expand(b, 1, -1)
-        x = torch.cat([bos, self.projector(feats), words, act], 1)
+        prop = self.proprio(proprio_n).unsqueeze(1)
+        x = torch.cat([bos, self.projector(feats), words, prop, act], 1)
         n = x.shape[1]
         x = x + self.pos[:, :n]
         key_ok = torch.cat([torch.ones(b, 1 + self.n_vis, dtype=torch.bool, device=dev),
-                            word_mask, torch.ones(b, 1, dtype=torch.bool, device=dev)], 1)
+                            word_mask, torch.ones(b, 2, dtype=torch.bool, device=dev)], 1)
         pad = torch.where(key_ok, 0.0, NEG)[:, None, None, :]
         cache = []
         h = x

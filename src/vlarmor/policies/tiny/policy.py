@@ -86,7 +86,7 @@ class TinyPolicy:
         b = images[self.cameras[0]].shape[0]
         ids, mask = self.tokenizer.encode(instructions)
         p_n = None if proprio is None else self.normalise_proprio(proprio)
-        if p_n is None and self.cfg.kind != "ar":
+        if p_n is None:
             p_n = torch.zeros(b, self.cfg.proprio_dim)
         a_n = None if actions is None else self.normalise_actions(actions)
         if self.cfg.kind == "flow" and noise is None:
@@ -104,7 +104,8 @@ class TinyPolicy:
             return self.unnormalise_actions(self.probe(images, instructions, proprio).actions
                                             ).numpy()
         ids, mask = self.tokenizer.encode(instructions)
-        return self.unnormalise_actions(self.model.decode_ar(images, ids, mask))[:, None].numpy()
+        actions_n = self.model.decode_ar(images, ids, mask, self.normalise_proprio(proprio))
+        return self.unnormalise_actions(actions_n)[:, None].numpy()
 
     def act(self, obs: dict[str, np.ndarray], instructions: list[str],
             env_ids: list[int] | None = None) -> np.ndarray:

@@ -1,0 +1,305 @@
+"""The one optimisation loop every patch attack runs, over frames from demonstrations.
+
+An attack is a weighted sum of named objectives (``METHODS``). Each step draws a batch of
+frames, gives every frame its own EOT placement, composites the patch (Eq. 1), probes the
+policy on the clean and the patched frames, and takes an Adam step (or, for EDPA, a signed
+gradient step) on the patch, which stays in [0, 1]. Every ``val_every`` steps the objective
+is measured on held-out demonstrations under fixed placements, and the best patch so far is
+kept. ``<out>.state.safetensors`` holds everything the loop needs to continue: the same
+command after a kill resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from vlarmor.attacks.objectives import (
+    attn_guidance_loss,
+    edpa_alignment_loss,
+    edpa_repulsion_loss,
+    expected_actions,
+    feature_dispersion_loss,
+    misalignment_loss,
+    uada_loss,
+    upa_loss,
+)
+from vlarmor.errors import VlarmorError
+from vlarmor.patch import EOTConfig, apply_patch, sample_placements, side_for_area
+from vlarmor.probe import ProbeOutput, patch_tokens
+
+# weights of the minimised sum; AGSD is Eq. 3, the ablations are the paper's Fig. 4
+METHODS: dict[str, dict[str, float]] = {
+    "agsd": {"attn": 0.8, "disp": -0.2, "misalign": -0.5},
+    "agsd-attn": {"attn": 0.8},
+    "agsd-sem": {"disp": -0.2, "misalign": -0.5},
+    "uada": {"uada": 1.0},
+    "upa": {"upa": 1.0},
+    "edpa": {"edpa_repulsion": 0.8, "edpa_alignment": 0.2},
+    "random": {},
+}
+SIGNED = {"edpa"}  # optimised by signed gradient steps, each term over its running mean
+
+
+@dataclass
+class AttackConfig:
+    method: str
+    policy: str
+    data: list[str]
+    out: str
+    area: float = 0.05
+    steps: int = 300
+    batch_size: int = 16
+    lr: float = 0.02  # Adam
+    signed_step: float = 2 / 255
+    val_every: int = 25
+    val_frames: int = 64
+    val_fraction: float = 0.1  # the last demonstrations, held out
+    tau_nce: float = 0.1
+    coverage: float = 0.5  # K_patch threshold
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise VlarmorError(f"unknown attack {self.method!r}; known: {', '.join(METHODS)}")
+
+
+def objective_terms(names, clean: ProbeOutput, adv: ProbeOutput, gt_n: torch.Tensor,
+                    k_patch: torch.Tensor, tau_nce: float) -> dict[str, torch.Tensor]:
+    """The named objectives of one batch. ``gt_n`` [B, K, A], the demonstrated actions in
+    the policy's normalised units."""
+    terms = {}
+    for name in names:
+        if name == "attn":
+            terms[name] = attn_guidance_loss(adv.act_attn, k_patch)
+        elif name == "disp":
+            terms[name] = feature_dispersion_loss(adv.image_embedding, clean.image_embedding,
+                                                  tau_nce)
+        elif name == "misalign":
+            terms[name] = misalignment_loss(adv.image_embedding, clean.image_embedding,
+                                            adv.text_embedding)
+        elif name in ("uada", "upa"):
+            gt = gt_n[:, 0]
+            if adv.action_logits is not None:
+                pred = expected_actions(adv.action_logits)
+                bins = adv.action_logits.shape[-1]
+                target = ((gt.clamp(-1, 1) + 1) / 2 * bins).long().clamp(0, bins - 1)
+                fidelity = F.cross_entropy(adv.action_logits.flatten(0, 1), target.flatten())
+            else:
+                pred = adv.actions[:, 0]
+                fidelity = (pred - gt).abs().mean()
+            terms[name] = (uada_loss(pred, gt, fidelity) if name == "uada"
+                           else upa_loss(pred[:, :3], gt[:, :3]))
+        elif name == "edpa_repulsion":
+            terms[name] = edpa_repulsion_loss(adv.patch_features, clean.patch_features, tau_nce)
+        elif name == "edpa_alignment":
+            terms[name] = edpa_alignment_loss(adv.image_embedding, adv.text_embedding)
+    return terms
+
+
+class Frames:
+    """Frames of demonstrations for an attack: training frames and held-out ones."""
+
+    def __init__(self, paths: list[str], policy, val_fraction: float) -> None:
+        from vlarmor.train import Demos
+
+        self.demos = Demos(paths, policy.cameras, policy.cfg.chunk)
+        demo_of = self.demos.demo_of
+        n_demos = int(demo_of.max()) + 1
+        held_out = max(1, round(val_fraction * n_demos))
+        if n_demos < 2:
+            raise VlarmorError("an attack needs at least 2 demonstrations (one held out)")
+        self.train = torch.nonzero(demo_of < n_demos - held_out).squeeze(1)
+        self.val = torch.nonzero(demo_of >= n_demos - held_out).squeeze(1)
+
+    def batch(self, idx: torch.Tensor, policy) -> dict:
+        d = self.demos
+        return {
+            "images": {c: d.images[c][idx].permute(0, 3, 1, 2).float() / 255
+                       for c in policy.cameras},
+            "instructions": [d.instructions[i] for i in idx.tolist()],
+            "proprio": d.proprio[idx],
+            "actions": d.actions[d.chunks[idx]],
+        }
+
+
+def _patched(images: dict, delta: torch.Tensor, placement) -> dict:
+    """The patch in the primary camera (a digital attack); other cameras stay clean."""
+    out = dict(images)
+    out["agentview"] = apply_patch(images["agentview"], delta, placement)
+    return out
+
+
+def _probe_pair(policy, batch: dict, delta: torch.Tensor, placement):
+    with torch.no_grad():
+        clean = policy.probe(batch["images"], batch["instructions"], batch["proprio"],
+                             batch["actions"], noise=batch.get("noise"))
+    adv = policy.probe(_patched(batch["images"], delta, placement), batch["instructions"],
+                       batch["proprio"], batch["actions"], noise=batch.get("noise"))
+    return clean, adv
+
+
+class Attack:
+    def __init__(self, cfg: AttackConfig, policy, frames: Frames) -> None:
+        self.cfg, self.policy, self.frames = cfg, policy, frames
+        self.weights = METHODS[cfg.method]
+        self.size = policy.image_size
+        self.side = max(2, round(side_for_area(cfg.area, self.size)))
+        self.eot = EOTConfig()
+        for p in policy.model.parameters():
+            p.requires_grad_(False)
+        policy.model.eval()
+        self.out = Path(cfg.out).with_suffix("")
+        self.state_path = self.out.with_name(self.out.name + ".state.safetensors")
+
+    # ------------------------------------------------------------------ validation
+    def _val_batch(self) -> tuple[dict, object]:
+        gen = torch.Generator().manual_seed(self.cfg.seed + 1)
+        val = self.frames.val
+        idx = val[torch.randperm(len(val), generator=gen)[: self.cfg.val_frames]]
+        batch = self.frames.batch(idx, self.policy)
+        batch["noise"] = self._noise(len(idx), gen)
+        return batch, sample_placements(len(idx), self.size, self.cfg.area, gen, self.eot)
+
+    def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
+        cfg = self.policy.cfg
+        if cfg.kind != "flow":
+            return None
+        return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
+
+    def terms(self, batch: dict, delta: torch.Tensor, placement) -> dict[str, torch.Tensor]:
+        clean, adv = _probe_pair(self.policy, batch, delta, placement)
+        k_patch = patch_tokens({"agentview": placement.mask}, adv.vis_grid, self.cfg.coverage)
+        gt_n = self.policy.normalise_actions(batch["actions"])
+        return objective_terms(self.weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)
+
+    def total(self, terms: dict[str, torch.Tensor], scale: dict[str, float]) -> torch.Tensor:
+        return sum(w * terms[n] / scale.get(n, 1.0) for n, w in self.weights.items())
+
+    @torch.no_grad()
+    def validate(self, delta: torch.Tensor, scale: dict) -> float:
+        if not self.weights:
+            return float("nan")
+        return float(self.total(self.terms(self.val_batch, delta, self.val_placement), scale))
+
+    # ------------------------------------------------------------------ state
+    def _save(self, state: dict) -> None:
+        tensors = {k: v.contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
+        meta = {k: json.dumps(v) for k, v in state.items() if not isinstance(v, torch.Tensor)}
+        tmp = self.state_path.with_suffix(".tmp")
+        save_file(tensors, str(tmp), metadata=meta)
+        os.replace(tmp, self.state_path)
+
+    def _load(self) -> dict:
+        tensors = load_file(str(self.state_path))
+        with safe_open(str(self.state_path), "pt") as f:
+            meta = {k: json.loads(v) for k, v in f.metadata().items()}
+        return {**tensors, **meta}
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> Path:
+        cfg = self.cfg
+        gen = torch.Generator().manual_seed(cfg.seed)
+        delta = torch.rand(3, self.side, self.side, generator=gen).requires_grad_(True)
+        best = delta.detach().clone()
+        state = {"step": 0, "curve": [], "val_curve": [], "best_val": None, "scale": {}}
+        opt = torch.optim.Adam([delta], lr=cfg.lr)
+        if self.state_path.is_file():
+            saved = self._load()
+            with torch.no_grad():
+                delta.copy_(saved["delta"])
+            best = saved["best"]
+            gen.set_state(saved["rng"])
+            state = {k: saved[k] for k in state}
+            if "exp_avg" in saved:
+                opt.state[delta] = {"step": saved["adam_step"], "exp_avg": saved["exp_avg"],
+                                    "exp_avg_sq": saved["exp_avg_sq"]}
+            print(f"[attack] resuming from step {state['step']}", file=sys.stderr)
+        self.val_batch, self.val_placement = self._val_batch()
+        t0, first = time.time(), state["step"]
+        steps = cfg.steps if self.weights else 0
+        while state["step"] < steps:
+            idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
+                                                  generator=gen)]
+            batch = self.frames.batch(idx, self.policy)
+            batch["noise"] = self._noise(len(idx), gen)
+            placement = sample_placements(len(idx), self.size, cfg.area, gen, self.eot)
+            terms = self.terms(batch, delta, placement)
+            if cfg.method in SIGNED:
+                # each term over the running mean of its magnitude, so neither dominates
+                for n, t in terms.items():
+                    v = abs(float(t.detach())) + 1e-8
+                    old = state["scale"].get(n)
+                    state["scale"][n] = v if old is None else 0.9 * old + 0.1 * v
+            total = self.total(terms, state["scale"])
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            with torch.no_grad():
+                if cfg.method in SIGNED:
+                    delta -= cfg.signed_step * delta.grad.sign()
+                else:
+                    opt.step()
+                delta.clamp_(0, 1)
+            state["step"] += 1
+            state["curve"].append([state["step"], float(total.detach()),
+                                   {n: float(t.detach()) for n, t in terms.items()}])
+            if state["step"] % cfg.val_every == 0 or state["step"] == steps:
+                val = self.validate(delta.detach(), state["scale"])
+                state["val_curve"].append([state["step"], val])
+                if state["best_val"] is None or val < state["best_val"]:
+                    state["best_val"], best = val, delta.detach().clone()
+                rate = (state["step"] - first) / (time.time() - t0)
+                eta = (steps - state["step"]) / max(rate, 1e-9) / 60
+                print(f"[attack] {cfg.method} step {state['step']}/{steps} "
+                      f"loss {float(total.detach()):.4f} val {val:.4f} "
+                      f"(best {state['best_val']:.4f}) {rate:.2f} steps/s ETA {eta:.1f} min",
+                      file=sys.stderr, flush=True)
+                snapshot = {**state, "delta": delta.detach(), "best": best,
+                            "rng": gen.get_state()}
+                if delta in opt.state:
+                    s = opt.state[delta]
+                    snapshot.update(adam_step=s["step"], exp_avg=s["exp_avg"],
+                                    exp_avg_sq=s["exp_avg_sq"])
+                self._save(snapshot)
+        if not self.weights:
+            state["best_val"] = None
+        return self._write(best, state)
+
+    def _write(self, best: torch.Tensor, state: dict) -> Path:
+        path = self.out.with_suffix(".safetensors")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "method": self.cfg.method, "weights": self.weights, "config": asdict(self.cfg),
+            "policy": self.policy.name, "side_px": self.side, "image_size": self.size,
+            "steps": state["step"], "best_val": state["best_val"],
+            "val_curve": state["val_curve"], "loss_curve": state["curve"],
+            "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
+        }
+        tmp = path.with_suffix(".tmp")
+        save_file({"patch": best.contiguous()}, str(tmp),
+                  metadata={"vlarmor": json.dumps({k: meta[k] for k in
+                                                   ("method", "policy", "side_px", "steps")})})
+        os.replace(tmp, path)
+        img = (best.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        Image.fromarray(img).save(self.out.with_suffix(".png"))
+        self.out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+        return path
+
+
+def attack(cfg: AttackConfig) -> Path:
+    from vlarmor.policies import load_policy
+
+    policy = load_policy(cfg.policy)
+    frames = Frames(cfg.data, policy, cfg.val_fraction)
+    return Attack(cfg, policy, frames).run()

@@ -1,0 +1,93 @@
+"""The attack loop: every method runs against every tiny architecture, the patch stays a
+printable image, the optimised objective improves on held-out frames, and a killed attack
+resumes exactly."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vlarmor.attacks import optimise
+from vlarmor.attacks.optimise import METHODS, AttackConfig, attack
+from vlarmor.demos import collect
+from vlarmor.envs.tabletop import suite_tasks
+from vlarmor.errors import VlarmorError
+from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
+from vlarmor.policies.tiny.tokenizer import build_vocab
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
+    collect("goal", 1, path, noise=0.1)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    vocab = build_vocab([t.instruction for t in suite_tasks("goal")])
+    root = tmp_path_factory.mktemp("ckpt")
+    out = {}
+    for kind in ("ar", "oft", "flow"):
+        torch.manual_seed(0)
+        save_checkpoint(TinyVLA(TinyConfig.defaults(kind, vocab)), root / kind)
+        out[kind] = root / kind
+    return out
+
+
+@pytest.mark.parametrize("kind", ["ar", "oft", "flow"])
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_runs_on_every_architecture(method, kind, demos, checkpoints, tmp_path):
+    cfg = AttackConfig(method, f"tiny-{kind}:{checkpoints[kind]}", [demos],
+                       str(tmp_path / "patch"), steps=2, batch_size=4, val_every=1,
+                       val_frames=4)
+    path = attack(cfg)
+    patch = load_file(str(path))["patch"]
+    assert patch.shape == (3, 14, 14)  # 5% of 64 x 64
+    assert patch.min() >= 0 and patch.max() <= 1
+    meta = json.loads((tmp_path / "patch.json").read_text())
+    assert meta["method"] == method and meta["weights"] == METHODS[method]
+    assert (tmp_path / "patch.png").is_file()
+    if method != "random":
+        assert len(meta["loss_curve"]) == 2 and len(meta["val_curve"]) == 2
+
+
+def test_agsd_raises_the_attention_on_the_patch_of_held_out_frames(demos, checkpoints,
+                                                                    tmp_path):
+    cfg = AttackConfig("agsd-attn", f"tiny-ar:{checkpoints['ar']}", [demos],
+                       str(tmp_path / "p"), steps=30, batch_size=8, val_every=30,
+                       val_frames=16, lr=0.05)
+    from vlarmor.policies import load_policy
+
+    policy = load_policy(cfg.policy)
+    run = optimise.Attack(cfg, policy, optimise.Frames(cfg.data, policy, cfg.val_fraction))
+    run.val_batch, run.val_placement = run._val_batch()
+    start = run.validate(torch.rand(3, run.side, run.side,
+                                    generator=torch.Generator().manual_seed(cfg.seed)), {})
+    run.run()
+    meta = json.loads((tmp_path / "p.json").read_text())
+    assert meta["best_val"] < start
+
+
+def test_a_killed_attack_resumes_exactly(demos, checkpoints, tmp_path, monkeypatch):
+    cfg = dict(method="agsd", policy=f"tiny-oft:{checkpoints['oft']}", data=[demos],
+               steps=4, batch_size=4, val_every=2, val_frames=4)
+    whole = load_file(str(attack(AttackConfig(out=str(tmp_path / "whole"), **cfg))))["patch"]
+    save = optimise.Attack._save
+
+    def crash_after_first_save(self, state):
+        save(self, state)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(optimise.Attack, "_save", crash_after_first_save)
+    with pytest.raises(KeyboardInterrupt):
+        attack(AttackConfig(out=str(tmp_path / "killed"), **cfg))
+    monkeypatch.setattr(optimise.Attack, "_save", save)
+    resumed = load_file(str(attack(AttackConfig(out=str(tmp_path / "killed"), **cfg))))["patch"]
+    assert torch.equal(whole, resumed)
+
+
+def test_unknown_method_is_named():
+    with pytest.raises(VlarmorError, match="unknown attack 'pgd'"):
+        AttackConfig("pgd", "tiny-ar", [], "x")
