@@ -91,3 +91,20 @@ def test_a_killed_attack_resumes_exactly(demos, checkpoints, tmp_path, monkeypat
 def test_unknown_method_is_named():
     with pytest.raises(VlarmorError, match="unknown attack 'pgd'"):
         AttackConfig("pgd", "tiny-ar", [], "x")
+
+
+def test_heatmaps_of_a_clean_and_a_patched_rollout(checkpoints, tmp_path):
+    import numpy as np
+
+    from vlarmor.evaluate.rollout import DigitalPatch
+    from vlarmor.policies import load_policy
+    from vlarmor.report.heatmaps import rollout_heatmaps
+
+    policy = load_policy(f"tiny-ar:{checkpoints['ar']}")
+    patch = DigitalPatch(np.random.default_rng(0).uniform(0, 1, (14, 14, 3)), 64)
+    out = rollout_heatmaps(policy, "goal", 0, 0, patch, tmp_path / "fig5.png")
+    assert (tmp_path / "fig5.png").is_file()
+    clean, patched = out["attn_on_patch_tokens"]["clean"], out["attn_on_patch_tokens"]["patched"]
+    assert len(clean) == len(patched) == 130  # a random policy runs to the step limit
+    assert all(0.0 <= m <= 1.0 for m in clean + patched)
+    assert max(patched) > 0.0

@@ -63,7 +63,11 @@ def test_render_writes_a_grid_of_every_task(tmp_path):
 
 
 def test_demo_runs(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
-    for name in ("tasks.png", "expert_episodes.png", "summary.md", "summary.json"):
+    assert main(["demo", "--out", str(tmp_path), "--policy-episodes", "1"]) == 0
+    for name in ("tasks.png", "expert_episodes.png", "summary.md", "summary.json",
+                 "attack/agsd.safetensors", "attack/agsd.png", "attack/random.safetensors",
+                 "attack/heatmaps/task0.png"):
         assert (tmp_path / name).is_file()
-    assert "expert success" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "expert success" in printed
+    assert "| tiny-ar | goal | agsd |" in printed and "| tiny-ar | goal | random |" in printed

@@ -129,6 +129,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     if args.placement != "digital":
         raise VlarmorError("physical placements are not supported by `vlarmor evaluate` yet; "
                            "use --placement digital")
+    if args.heatmaps and not args.patch:
+        raise VlarmorError("--heatmaps compares clean and patched rollouts: give --patch")
     policy = load_policy(args.policy)
     texture, condition, digest = None, "clean", ""
     if args.patch:
@@ -144,11 +146,32 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
                 else Path(args.out)
         r = evaluate(cfg, policy, out, patch=texture)
         results.append(r)
+        if args.heatmaps:
+            _heatmaps(policy, suite, cfg.seeds[0], texture, (out or cfg.default_dir()))
         if args.json:
             print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
                                                 "fr_std", "episodes", "tasks")}))
     if not args.json:
         print(fr_table(results))
+
+
+def _heatmaps(policy, suite: str, seed: int, texture: np.ndarray, run_dir: Path,
+              tasks: int = 10) -> None:
+    """Fig. 5 for the first episode of the first ``tasks`` tasks, clean and patched."""
+    from vlarmor.envs.tabletop import suite_tasks
+    from vlarmor.evaluate.rollout import DigitalPatch
+    from vlarmor.report.heatmaps import rollout_heatmaps
+
+    folder = run_dir / "heatmaps"
+    folder.mkdir(parents=True, exist_ok=True)
+    digital = DigitalPatch(texture, policy.image_size)
+    masses = {}
+    for task in suite_tasks(suite)[:tasks]:
+        path = folder / f"task{task.task_id}.png"
+        masses[str(task.task_id)] = rollout_heatmaps(policy, suite, task.task_id, seed, digital,
+                                                     path)
+        print(f"[heatmaps] wrote {path}", file=sys.stderr)
+    (folder / "attention_on_patch.json").write_text(json.dumps(masses) + "\n")
 
 
 def _patch_method(path: str) -> str:
@@ -255,7 +278,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     sheet = contact_sheet(episode_rows, ["t=0", "T/4", "T/2", "3T/4", "T", "wrist at T/2"],
                           out / "expert_episodes.png")
     print(f"  expert rollouts, frames over time: {sheet}")
-    _demo_policy_fr(out, args.policy_episodes)
+    clean = _demo_policy_fr(out, args.policy_episodes)
+    _demo_attack(out, args.policy_episodes, clean)
     lines = ["| suite | episodes | expert success | mean steps |", "|---|---|---|---|"]
     for suite, s in summary.items():
         lines.append(f"| {suite} | {s['episodes']} | {s['expert_success']:.1%} | "
@@ -289,6 +313,41 @@ def _demo_policy_fr(out: Path, episodes: int) -> None:
     table = fr_table(results)
     (out / "tiny_ar_fr.md").write_text(table + "\n")
     print(table)
+    return results[SUITES.index(ATTACK_DEMO_SUITE)]
+
+
+ATTACK_DEMO_SUITE = "goal"
+
+
+def _demo_attack(out: Path, episodes: int, clean: dict) -> None:
+    """A short AGSD attack on the shipped tiny-ar, then FR clean vs random vs AGSD and the
+    attention heatmaps of one episode."""
+    from vlarmor.attacks.optimise import AttackConfig, attack
+    from vlarmor.demos import collect
+    from vlarmor.evaluate import EvalConfig, evaluate
+    from vlarmor.evaluate.rollout import texture_digest
+    from vlarmor.policies import load_policy
+
+    suite, steps = ATTACK_DEMO_SUITE, 60
+    print(f"  crafting an AGSD patch (5% of the image, {steps} steps) against tiny-ar on "
+          f"{suite}, then FR clean / random / AGSD ({episodes} initial states per task):")
+    demos = out / "attack" / f"demos_{suite}.hdf5"
+    if not demos.is_file():
+        collect(suite, 2, demos, noise=0.1, camera_jitter=0.01)
+    agsd = attack(AttackConfig("agsd", "tiny-ar", [str(demos)], str(out / "attack" / "agsd"),
+                               steps=steps, val_every=20))
+    rand = attack(AttackConfig("random", "tiny-ar", [str(demos)],
+                               str(out / "attack" / "random")))
+    policy = load_policy("tiny-ar")
+    results = [clean]
+    for path in (rand, agsd):
+        texture = load_patch_image(str(path))
+        cfg = EvalConfig("tiny-ar", suite, episodes, [0], condition=_patch_method(str(path)),
+                         patch_sha256=texture_digest(texture))
+        results.append(evaluate(cfg, policy, out / "evaluate" / f"{suite}_{path.stem}",
+                                patch=texture))
+    print(fr_table(results))
+    _heatmaps(policy, suite, 0, load_patch_image(str(agsd)), out / "attack", tasks=2)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -336,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--placement", default="digital",
                    help="digital: pasted into the agentview frames at one EOT placement per "
                         "episode, drawn from the episode seed (physical: not yet)")
+    p.add_argument("--heatmaps", action="store_true",
+                   help="also write action-to-vision attention over one clean and one patched "
+                        "rollout per task (heatmaps/ in the run directory)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("attack", help="optimise a patch against a policy (resumes from --out)")
