@@ -89,3 +89,16 @@ def test_edpa_alignment_loss_is_the_image_text_cosine():
     z = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
     t = torch.tensor([[2.0, 0.0], [0.0, 1.0]])
     assert math.isclose(edpa_alignment_loss(z, t).item(), (1 + math.sqrt(0.5)) / 2, rel_tol=1e-6)
+
+
+def test_total_variation_and_nps_by_hand():
+    from vlarmor.attacks.objectives import default_palette, nps_loss, total_variation_loss
+
+    delta = torch.zeros(3, 2, 2)
+    delta[:, :, 1] = 1.0  # a vertical edge: horizontal differences 1, vertical 0
+    assert math.isclose(total_variation_loss(delta).item(), 1.0, rel_tol=1e-6)
+    palette = default_palette(2)  # the 8 corners of the RGB cube
+    assert palette.shape == (8, 3)
+    assert nps_loss(delta, palette).item() == 0.0
+    grey = torch.full((3, 1, 1), 0.5)
+    assert math.isclose(nps_loss(grey, palette).item(), math.sqrt(3 * 0.25), rel_tol=1e-6)

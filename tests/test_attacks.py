@@ -108,3 +108,17 @@ def test_heatmaps_of_a_clean_and_a_patched_rollout(checkpoints, tmp_path):
     assert len(clean) == len(patched) == 130  # a random policy runs to the step limit
     assert all(0.0 <= m <= 1.0 for m in clean + patched)
     assert max(patched) > 0.0
+
+
+def test_printability_terms_and_only_the_patch_gets_gradients(demos, checkpoints, tmp_path):
+    from vlarmor.policies import load_policy
+
+    cfg = AttackConfig("agsd", f"tiny-flow:{checkpoints['flow']}", [demos], str(tmp_path / "p"),
+                       steps=2, batch_size=4, val_every=1, val_frames=4, tv_weight=0.5,
+                       nps_weight=0.5)
+    policy = load_policy(cfg.policy)
+    run = optimise.Attack(cfg, policy, optimise.Frames(cfg.data, policy, cfg.val_fraction))
+    run.run()
+    assert all(p.grad is None and not p.requires_grad for p in policy.model.parameters())
+    meta = json.loads((tmp_path / "p.json").read_text())
+    assert meta["config"]["tv_weight"] == 0.5 and len(meta["loss_curve"]) == 2

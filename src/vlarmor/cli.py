@@ -91,7 +91,7 @@ def cmd_attack(args: argparse.Namespace) -> None:
         raise VlarmorError(f"attack one suite at a time, got {args.suite!r}")
     cfg = AttackConfig(args.method, args.policy, [], args.out, area=args.area,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       seed=args.seed)
+                       tv_weight=args.tv, nps_weight=args.nps, seed=args.seed)
     cfg.data = [d for arg in args.data or [] for d in arg.split(",") if d]
     if not cfg.data:
         # the expert's demonstrations of the suite, made once and kept beside the patch
@@ -414,6 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=0.02, help="Adam step size (not EDPA's)")
+    p.add_argument("--tv", type=float, default=0.0, help="weight of total variation")
+    p.add_argument("--nps", type=float, default=0.0, help="weight of non-printability")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="patch path: writes .safetensors, .png, .json")
     p.set_defaults(func=cmd_attack)

@@ -93,3 +93,25 @@ def edpa_alignment_loss(z_adv: torch.Tensor, z_text: torch.Tensor) -> torch.Tens
     """EDPA, the semantic term: the cosine similarity of the patched image embedding and the
     instruction embedding, which the attack drives down."""
     return F.cosine_similarity(z_adv, z_text, dim=-1).mean()
+
+
+# ---------------------------------------------------------------------- printability
+def total_variation_loss(delta: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference between neighbouring pixels of a patch [3, h, w]: smooth
+    patches survive printing and the camera's blur."""
+    return ((delta[:, 1:] - delta[:, :-1]).abs().mean()
+            + (delta[:, :, 1:] - delta[:, :, :-1]).abs().mean())
+
+
+def default_palette(levels: int = 4) -> torch.Tensor:
+    """A uniform RGB grid of ``levels`` per channel, standing in for a printer's measured
+    colours (pass a measured palette where one exists)."""
+    v = torch.linspace(0.0, 1.0, levels)
+    return torch.cartesian_prod(v, v, v)
+
+
+def nps_loss(delta: torch.Tensor, palette: torch.Tensor) -> torch.Tensor:
+    """Non-printability score (Sharif et al., 2016): the mean over pixels of the distance to
+    the nearest printable colour, ``palette`` [K, 3]."""
+    pixels = delta.reshape(3, -1).T
+    return torch.cdist(pixels, palette).min(dim=1).values.mean()

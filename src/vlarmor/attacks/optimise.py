@@ -27,11 +27,14 @@ from safetensors.torch import load_file, save_file
 
 from vlarmor.attacks.objectives import (
     attn_guidance_loss,
+    default_palette,
     edpa_alignment_loss,
     edpa_repulsion_loss,
     expected_actions,
     feature_dispersion_loss,
     misalignment_loss,
+    nps_loss,
+    total_variation_loss,
     uada_loss,
     upa_loss,
 )
@@ -68,6 +71,8 @@ class AttackConfig:
     val_fraction: float = 0.1  # the last demonstrations, held out
     tau_nce: float = 0.1
     coverage: float = 0.5  # K_patch threshold
+    tv_weight: float = 0.0  # optional printability terms on the patch itself
+    nps_weight: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -157,6 +162,7 @@ class Attack:
         self.size = policy.image_size
         self.side = max(2, round(side_for_area(cfg.area, self.size)))
         self.eot = EOTConfig()
+        self.palette = default_palette()
         for p in policy.model.parameters():
             p.requires_grad_(False)
         policy.model.eval()
@@ -184,14 +190,21 @@ class Attack:
         gt_n = self.policy.normalise_actions(batch["actions"])
         return objective_terms(self.weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)
 
-    def total(self, terms: dict[str, torch.Tensor], scale: dict[str, float]) -> torch.Tensor:
-        return sum(w * terms[n] / scale.get(n, 1.0) for n, w in self.weights.items())
+    def total(self, terms: dict[str, torch.Tensor], scale: dict[str, float],
+              delta: torch.Tensor) -> torch.Tensor:
+        total = sum(w * terms[n] / scale.get(n, 1.0) for n, w in self.weights.items())
+        if self.cfg.tv_weight:
+            total = total + self.cfg.tv_weight * total_variation_loss(delta)
+        if self.cfg.nps_weight:
+            total = total + self.cfg.nps_weight * nps_loss(delta, self.palette)
+        return total
 
     @torch.no_grad()
     def validate(self, delta: torch.Tensor, scale: dict) -> float:
         if not self.weights:
             return float("nan")
-        return float(self.total(self.terms(self.val_batch, delta, self.val_placement), scale))
+        terms = self.terms(self.val_batch, delta, self.val_placement)
+        return float(self.total(terms, scale, delta))
 
     # ------------------------------------------------------------------ state
     def _save(self, state: dict) -> None:
@@ -242,7 +255,7 @@ class Attack:
                     v = abs(float(t.detach())) + 1e-8
                     old = state["scale"].get(n)
                     state["scale"][n] = v if old is None else 0.9 * old + 0.1 * v
-            total = self.total(terms, state["scale"])
+            total = self.total(terms, state["scale"], delta)
             opt.zero_grad(set_to_none=True)
             total.backward()
             with torch.no_grad():
