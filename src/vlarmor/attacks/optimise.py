@@ -53,6 +53,7 @@ METHODS: dict[str, dict[str, float]] = {
     "random": {},
 }
 SIGNED = {"edpa"}  # optimised by signed gradient steps, each term over its running mean
+NEEDS_CLEAN = {"disp", "misalign", "edpa_repulsion"}  # terms that compare with the clean frame
 
 
 @dataclass
@@ -80,10 +81,10 @@ class AttackConfig:
             raise VlarmorError(f"unknown attack {self.method!r}; known: {', '.join(METHODS)}")
 
 
-def objective_terms(names, clean: ProbeOutput, adv: ProbeOutput, gt_n: torch.Tensor,
+def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: torch.Tensor,
                     k_patch: torch.Tensor, tau_nce: float) -> dict[str, torch.Tensor]:
     """The named objectives of one batch. ``gt_n`` [B, K, A], the demonstrated actions in
-    the policy's normalised units."""
+    the policy's normalised units; ``clean`` is needed only by the terms in NEEDS_CLEAN."""
     terms = {}
     for name in names:
         if name == "attn":
@@ -96,16 +97,18 @@ def objective_terms(names, clean: ProbeOutput, adv: ProbeOutput, gt_n: torch.Ten
                                             adv.text_embedding)
         elif name in ("uada", "upa"):
             gt = gt_n[:, 0]
-            if adv.action_logits is not None:
-                pred = expected_actions(adv.action_logits)
-                bins = adv.action_logits.shape[-1]
+            logits = adv.action_logits
+            pred = expected_actions(logits) if logits is not None else adv.actions[:, 0]
+            if name == "upa":
+                terms[name] = upa_loss(pred[:, :3], gt[:, :3])
+                continue
+            if logits is not None:
+                bins = logits.shape[-1]
                 target = ((gt.clamp(-1, 1) + 1) / 2 * bins).long().clamp(0, bins - 1)
-                fidelity = F.cross_entropy(adv.action_logits.flatten(0, 1), target.flatten())
+                fidelity = F.cross_entropy(logits.flatten(0, 1), target.flatten())
             else:
-                pred = adv.actions[:, 0]
                 fidelity = (pred - gt).abs().mean()
-            terms[name] = (uada_loss(pred, gt, fidelity) if name == "uada"
-                           else upa_loss(pred[:, :3], gt[:, :3]))
+            terms[name] = uada_loss(pred, gt, fidelity)
         elif name == "edpa_repulsion":
             terms[name] = edpa_repulsion_loss(adv.patch_features, clean.patch_features, tau_nce)
         elif name == "edpa_alignment":
@@ -146,10 +149,12 @@ def _patched(images: dict, delta: torch.Tensor, placement) -> dict:
     return out
 
 
-def _probe_pair(policy, batch: dict, delta: torch.Tensor, placement):
-    with torch.no_grad():
-        clean = policy.probe(batch["images"], batch["instructions"], batch["proprio"],
-                             batch["actions"], noise=batch.get("noise"))
+def _probe_pair(policy, batch: dict, delta: torch.Tensor, placement, need_clean: bool):
+    clean = None
+    if need_clean:
+        with torch.no_grad():
+            clean = policy.probe(batch["images"], batch["instructions"], batch["proprio"],
+                                 batch["actions"], noise=batch.get("noise"))
     adv = policy.probe(_patched(batch["images"], delta, placement), batch["instructions"],
                        batch["proprio"], batch["actions"], noise=batch.get("noise"))
     return clean, adv
@@ -185,7 +190,8 @@ class Attack:
         return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
 
     def terms(self, batch: dict, delta: torch.Tensor, placement) -> dict[str, torch.Tensor]:
-        clean, adv = _probe_pair(self.policy, batch, delta, placement)
+        clean, adv = _probe_pair(self.policy, batch, delta, placement,
+                                 bool(NEEDS_CLEAN & self.weights.keys()))
         k_patch = patch_tokens({"agentview": placement.mask}, adv.vis_grid, self.cfg.coverage)
         gt_n = self.policy.normalise_actions(batch["actions"])
         return objective_terms(self.weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)

@@ -60,8 +60,9 @@ def rollout_heatmaps(policy, suite: str, task_id: int, seed: int, digital_patch,
                 obs["agentview_rgb"] = digital_patch.apply(obs["agentview_rgb"], [0])
             action = policy.act(obs, env.instructions[:1], env_ids=[0])
             attn, grid = _attention_map(policy, obs, env.instructions[0], action[0])
-            mask = {"agentview": digital_patch.placements[0].mask}
-            k_patch = patch_tokens(mask, grid)[0, : grid.tokens_per_camera].numpy()
+            if not frames:  # the placement is held for the episode
+                mask = {"agentview": digital_patch.placements[0].mask}
+                k_patch = patch_tokens(mask, grid)[0, : grid.tokens_per_camera].numpy()
             frames.append(obs["agentview_rgb"][0])
             maps.append(attn)
             on_patch.append(float(attn.reshape(-1)[k_patch].sum()))
