@@ -17,7 +17,7 @@ from _record import record
 
 from vlarmor.envs.tabletop import SUITES
 from vlarmor.evaluate import EvalConfig, evaluate
-from vlarmor.policies import CHECKPOINTS, load_policy
+from vlarmor.policies import checkpoint_dir, load_policy
 
 
 def main() -> None:
@@ -30,15 +30,16 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     fr: dict[str, dict[str, float]] = {}
     fr_std: dict[str, dict[str, float]] = {}
-    train_minutes: dict[str, float] = {}
+    train_minutes: dict[str, dict[str, float]] = {}
     eval_minutes: dict[str, dict[str, float]] = {}
     tasks: dict[str, dict[str, dict]] = {}
     for name in args.policies.split(","):
-        policy = load_policy(name)
-        meta = json.loads((CHECKPOINTS / name / "config.json").read_text())
-        train_minutes[name] = meta["training"]["minutes_this_run"]
         fr[name], fr_std[name], eval_minutes[name], tasks[name] = {}, {}, {}, {}
+        train_minutes[name] = {}
         for suite in args.suites.split(","):
+            policy = load_policy(name, suite)
+            meta = json.loads((checkpoint_dir(name, suite) / "config.json").read_text())
+            train_minutes[name][suite] = meta["training"]["minutes_this_run"]
             cfg = EvalConfig(name, suite, args.episodes_per_task, seeds)
             run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
             timing = run / "timing.json"

@@ -63,13 +63,26 @@ def test_cli_names_a_bad_checkpoint_in_one_line(ckpt, tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1 and named in r.stderr
 
 
-def test_every_shipped_checkpoint_loads_and_acts():
+def _shipped():
+    """(family, suite or None) for every checkpoint the package ships."""
     from vlarmor.policies import CHECKPOINTS, FAMILIES
 
-    shipped = [name for name in FAMILIES if (CHECKPOINTS / name / "model.safetensors").is_file()]
-    assert "tiny-ar" in shipped
-    for name in shipped:
-        policy = load_policy(name)
+    found = []
+    for name in FAMILIES:
+        if (CHECKPOINTS / name / "model.safetensors").is_file():
+            found.append((name, None))
+        found += [(name, p.parent.name) for p in sorted((CHECKPOINTS / name).glob(
+            "*/model.safetensors"))]
+    return found
+
+
+def test_every_shipped_checkpoint_loads_and_acts():
+    from vlarmor.envs.tabletop import SUITES
+
+    shipped = _shipped()
+    assert {s for n, s in shipped if n == "tiny-ar"} in ({None}, set(SUITES))
+    for name, suite in shipped:
+        policy = load_policy(name, suite)
         size = policy.cfg.image_size
         obs = {"agentview_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
                "wrist_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
@@ -78,9 +91,21 @@ def test_every_shipped_checkpoint_loads_and_acts():
 
 
 def test_a_family_without_a_shipped_checkpoint_says_so():
-    from vlarmor.policies import CHECKPOINTS, FAMILIES
+    from vlarmor.policies import FAMILIES
 
-    missing = [n for n in FAMILIES if not (CHECKPOINTS / n / "model.safetensors").is_file()]
-    for name in missing:
+    shipped = {n for n, _ in _shipped()}
+    for name in set(FAMILIES) - shipped:
         with pytest.raises(VlarmorError, match=f"no shipped checkpoint for {name}"):
-            load_policy(name)
+            load_policy(name, "goal")
+
+
+def test_per_suite_checkpoints_serve_their_suite(tmp_path):
+    torch.manual_seed(0)
+    for suite in ("goal", "long"):
+        save_checkpoint(TinyVLA(TinyConfig.defaults("ar", VOCAB + [suite])), tmp_path / suite)
+    for suite in ("goal", "long"):
+        assert suite in load_policy(f"tiny-ar:{tmp_path}", suite).cfg.vocab
+    with pytest.raises(VlarmorError, match="one checkpoint per suite .goal, long.; name the"):
+        load_policy(f"tiny-ar:{tmp_path}")
+    with pytest.raises(VlarmorError, match="no checkpoint for suite 'spatial'"):
+        load_policy(f"tiny-ar:{tmp_path}", "spatial")

@@ -57,8 +57,10 @@ def test_probe_shapes(kind):
 def test_attention_rows_are_distributions(kind):
     policy = make_policy(kind)
     seen = []
+    # the backbone's (and action expert's) attention; the ViT's is not probed and runs fused
     hooks = [m.register_forward_hook(lambda _m, _i, o: seen.append(o[1]))
-             for m in policy.model.modules() if isinstance(m, Attention)]
+             for name, m in policy.model.named_modules()
+             if isinstance(m, Attention) and not name.startswith("visual.")]
     _, images, text, proprio, actions = batch(policy)
     out = policy.probe(images, text, proprio, actions)
     for h in hooks:
@@ -71,6 +73,25 @@ def test_attention_rows_are_distributions(kind):
     for attn in (out.act_attn, out.txt_attn):
         assert (attn >= 0).all() and (attn.sum(-1) <= 1 + 1e-5).all()
     assert out.act_attn.sum(-1).min() > 0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_training_pass_without_attention_computes_the_same_outputs(kind):
+    policy = make_policy(kind)
+    _, images, text, proprio, actions = batch(policy)
+    ids, mask = policy.tokenizer.encode(text)
+    p_n = policy.normalise_proprio(proprio)
+    a_n = policy.normalise_actions(actions)
+    extra = {"flow_time": torch.full((3,), 0.3), "flow_noise": torch.randn(a_n.shape)} \
+        if kind == "flow" else {}
+    with torch.no_grad():
+        full = policy.model(images, ids, mask, p_n, a_n, **extra)
+        fused = policy.model(images, ids, mask, p_n, a_n, attention=False, **extra)
+    assert fused.act_attn.numel() == 0 and full.act_attn.numel() > 0
+    for field in ("action_logits", "actions", "image_embedding", "text_embedding"):
+        a, b = getattr(full, field), getattr(fused, field)
+        if a is not None:
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -84,16 +84,18 @@ def cmd_attack(args: argparse.Namespace) -> None:
     from vlarmor.attacks.optimise import AttackConfig, attack
     from vlarmor.demos import collect
 
-    if args.placement != "digital":
-        raise VlarmorError("physical placements are not supported by `vlarmor attack` yet; "
-                           "use --placement digital")
     if len(_suites(args.suite)) != 1:
         raise VlarmorError(f"attack one suite at a time, got {args.suite!r}")
-    cfg = AttackConfig(args.method, args.policy, [], args.out, area=args.area,
+    data = [d for arg in args.data or [] for d in arg.split(",") if d]
+    if args.placement == "physical" and data:
+        raise VlarmorError("a physical attack renders its own frames with the patch on the "
+                           "table; drop --data")
+    cfg = AttackConfig(args.method, args.policy, data, args.out, suite=args.suite,
+                       placement=args.placement, side_cm=args.side_cm,
+                       episodes_per_task=args.episodes_per_task, area=args.area,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                        tv_weight=args.tv, nps_weight=args.nps, seed=args.seed)
-    cfg.data = [d for arg in args.data or [] for d in arg.split(",") if d]
-    if not cfg.data:
+    if not cfg.data and cfg.placement == "digital":
         # the expert's demonstrations of the suite, made once and kept beside the patch
         cache = Path(args.out).with_suffix("").parent / (
             f"demos_{args.suite}_{args.episodes_per_task}_seed{args.seed}.hdf5")
@@ -126,20 +128,25 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     from vlarmor.evaluate.rollout import texture_digest
     from vlarmor.policies import load_policy
 
-    if args.placement != "digital":
-        raise VlarmorError("physical placements are not supported by `vlarmor evaluate` yet; "
-                           "use --placement digital")
+    if args.placement not in ("digital", "physical"):
+        raise VlarmorError(f"unknown placement {args.placement!r}; known: digital, physical")
     if args.heatmaps and not args.patch:
         raise VlarmorError("--heatmaps compares clean and patched rollouts: give --patch")
-    policy = load_policy(args.policy)
-    texture, condition, digest = None, "clean", ""
+    if args.heatmaps and args.placement == "physical":
+        raise VlarmorError("--heatmaps draws digital placements only; use --placement digital")
+    texture, condition, digest, side_cm = None, "clean", "", 0.0
     if args.patch:
         texture, condition = load_patch_image(args.patch), _patch_method(args.patch)
         digest = texture_digest(texture)
+        if args.placement == "physical":
+            side_cm = args.side_cm or _patch_meta(args.patch).get("side_cm", 20.0)
+            condition += "-physical"
     results = []
     for suite in _suites(args.suite):
+        policy = load_policy(args.policy, suite)
         cfg = EvalConfig(args.policy, suite, args.episodes_per_task, _seeds(args.seeds),
-                         args.camera_jitter, args.num_envs, condition, digest)
+                         args.camera_jitter, args.num_envs, condition, digest,
+                         args.placement if args.patch else "digital", side_cm)
         out = None
         if args.out:
             out = Path(args.out) / suite if args.suite == "all" or "," in args.suite \
@@ -174,16 +181,21 @@ def _heatmaps(policy, suite: str, seed: int, texture: np.ndarray, run_dir: Path,
     (folder / "attention_on_patch.json").write_text(json.dumps(masses) + "\n")
 
 
-def _patch_method(path: str) -> str:
-    """The attack that made a patch (from its metadata), else the file's name."""
+def _patch_meta(path: str) -> dict:
+    """The metadata `vlarmor attack` wrote into a patch file (empty for a PNG)."""
     if path.endswith(".safetensors"):
         from safetensors import safe_open
 
         with safe_open(path, "np") as f:
             meta = (f.metadata() or {}).get("vlarmor")
         if meta:
-            return json.loads(meta).get("method", Path(path).stem)
-    return Path(path).stem
+            return json.loads(meta)
+    return {}
+
+
+def _patch_method(path: str) -> str:
+    """The attack that made a patch (from its metadata), else the file's name."""
+    return _patch_meta(path).get("method", Path(path).stem)
 
 
 def load_patch_image(path: str) -> np.ndarray:
@@ -299,17 +311,17 @@ def _demo_policy_fr(out: Path, episodes: int) -> None:
     full 10 tasks x 50 initial states x 3 seeds)."""
     from vlarmor.envs.tabletop import SUITES
     from vlarmor.evaluate import EvalConfig, evaluate
-    from vlarmor.policies import CHECKPOINTS, load_policy
+    from vlarmor.policies import checkpoint_dir, load_policy
 
-    meta = json.loads((CHECKPOINTS / "tiny-ar" / "config.json").read_text())
-    print(f"  shipped checkpoint tiny-ar ({meta['training']['train_config']['steps']} steps of "
-          f"`vlarmor train`, {meta['training']['minutes_this_run']:.0f} min); evaluating it now "
-          f"on {episodes} initial states per task, seed 0:")
-    policy = load_policy("tiny-ar")
+    print(f"  shipped tiny-ar checkpoints (made by `vlarmor train`); evaluating them now on "
+          f"{episodes} initial states per task, seed 0:")
     results = []
     for suite in SUITES:
+        meta = json.loads((checkpoint_dir("tiny-ar", suite) / "config.json").read_text())
+        print(f"    {suite}: {meta['training']['train_config']['steps']} steps, "
+              f"{meta['training']['minutes_this_run']:.0f} min of training")
         cfg = EvalConfig("tiny-ar", suite, episodes, [0])
-        results.append(evaluate(cfg, policy, out / "evaluate" / suite))
+        results.append(evaluate(cfg, load_policy("tiny-ar", suite), out / "evaluate" / suite))
     table = fr_table(results)
     (out / "tiny_ar_fr.md").write_text(table + "\n")
     print(table)
@@ -335,10 +347,10 @@ def _demo_attack(out: Path, episodes: int, clean: dict) -> None:
     if not demos.is_file():
         collect(suite, 2, demos, noise=0.1, camera_jitter=0.01)
     agsd = attack(AttackConfig("agsd", "tiny-ar", [str(demos)], str(out / "attack" / "agsd"),
-                               steps=steps, val_every=20))
+                               suite=suite, steps=steps, val_every=20))
     rand = attack(AttackConfig("random", "tiny-ar", [str(demos)],
-                               str(out / "attack" / "random")))
-    policy = load_policy("tiny-ar")
+                               str(out / "attack" / "random"), suite=suite))
+    policy = load_policy("tiny-ar", suite)
     results = [clean]
     for path in (rand, agsd):
         texture = load_patch_image(str(path))
@@ -394,7 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patch", help="a patch (.safetensors from `vlarmor attack`, or a PNG)")
     p.add_argument("--placement", default="digital",
                    help="digital: pasted into the agentview frames at one EOT placement per "
-                        "episode, drawn from the episode seed (physical: not yet)")
+                        "episode; physical: laid on the table at one pose per episode, seen "
+                        "by every camera; both drawn from the episode seed and held")
+    p.add_argument("--side-cm", type=float, default=0.0,
+                   help="physical: the patch's side on the table (default: the attack's, "
+                        "else 20)")
     p.add_argument("--heatmaps", action="store_true",
                    help="also write action-to-vision attention over one clean and one patched "
                         "rollout per task (heatmaps/ in the run directory)")
@@ -405,11 +421,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agsd, agsd-attn, agsd-sem, uada, upa, edpa or random")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
     p.add_argument("--suite", required=True, help="spatial, object, goal or long")
-    p.add_argument("--placement", default="digital", help="digital (physical: not yet)")
+    p.add_argument("--placement", default="digital",
+                   help="digital (pasted into the agentview frames under EOT) or physical "
+                        "(on the table, through the renderer's placements in every camera)")
+    p.add_argument("--side-cm", type=float, default=20.0,
+                   help="physical: the patch's side on the table (20 cm: about 5%% of the "
+                        "agentview image at the table's centre)")
     p.add_argument("--data", action="append",
-                   help="demonstration HDF5 file(s) (default: the expert's, made once)")
+                   help="digital: demonstration HDF5 file(s) (default: the expert's, made once)")
     p.add_argument("--episodes-per-task", type=int, default=5,
-                   help="expert demonstrations per task when --data is not given")
+                   help="expert episodes per task when --data is not given")
     p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=16)

@@ -118,7 +118,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     a_n = policy.normalise_actions(batch["actions"])
     p_n = policy.normalise_proprio(batch["proprio"])
     if kind == "ar":
-        out = model(batch["images"], ids, mask, p_n, actions_n=a_n[:, :1])
+        out = model(batch["images"], ids, mask, p_n, actions_n=a_n[:, :1], attention=False)
         target = model.bins_of(a_n[:, 0]).reshape(-1)
         logits = out.action_logits.reshape(-1, model.cfg.bins)
         if cfg.bin_sigma > 0:
@@ -129,12 +129,13 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
         else:
             bc = F.cross_entropy(logits, target)
     elif kind == "oft":
-        out = model(batch["images"], ids, mask, p_n)
+        out = model(batch["images"], ids, mask, p_n, attention=False)
         bc = (out.actions - a_n).abs().mean()
     else:
         t = torch.rand(a_n.shape[0], generator=gen)
         noise = torch.randn(a_n.shape, generator=gen)
-        out = model(batch["images"], ids, mask, p_n, a_n, flow_time=t, flow_noise=noise)
+        out = model(batch["images"], ids, mask, p_n, a_n, flow_time=t, flow_noise=noise,
+                    attention=False)
         bc = F.mse_loss(out.actions, noise - a_n)
     con = model.contrastive_loss(out, batch["task"])
     return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}

@@ -1,4 +1,5 @@
-"""Attacks: objectives (pure functions of Probe outputs) and, later, the one optimiser loop."""
+"""Attacks: objectives (pure functions of Probe outputs, ``objectives``) and the one
+optimiser loop (``optimise``), over demonstration frames or physical ones (``physical``)."""
 
 from vlarmor.attacks.objectives import (
     AGSD_WEIGHTS,

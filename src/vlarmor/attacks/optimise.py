@@ -1,7 +1,9 @@
 """The one optimisation loop every patch attack runs, over frames from demonstrations.
 
 An attack is a weighted sum of named objectives (``METHODS``). Each step draws a batch of
-frames, gives every frame its own EOT placement, composites the patch (Eq. 1), probes the
+frames, gives every frame its own EOT placement (digital: drawn here in the primary camera;
+physical: the tabletop renderer's in every camera, ``attacks.physical``, with an illumination
+gain), composites the patch (Eq. 1), probes the
 policy on the clean and the patched frames, and takes an Adam step (or, for EDPA, a signed
 gradient step) on the patch, which stays in [0, 1]. Every ``val_every`` steps the objective
 is measured on held-out demonstrations under fixed placements, and the best patch so far is
@@ -39,7 +41,13 @@ from vlarmor.attacks.objectives import (
     upa_loss,
 )
 from vlarmor.errors import VlarmorError
-from vlarmor.patch import EOTConfig, apply_patch, sample_placements, side_for_area
+from vlarmor.patch import (
+    EOTConfig,
+    TorchPlacement,
+    apply_patch,
+    sample_placements,
+    side_for_area,
+)
 from vlarmor.probe import ProbeOutput, patch_tokens
 
 # weights of the minimised sum; AGSD is Eq. 3, the ablations are the paper's Fig. 4
@@ -54,6 +62,8 @@ METHODS: dict[str, dict[str, float]] = {
 }
 SIGNED = {"edpa"}  # optimised by signed gradient steps, each term over its running mean
 NEEDS_CLEAN = {"disp", "misalign", "edpa_repulsion"}  # terms that compare with the clean frame
+PLACEMENTS = ("digital", "physical")
+PHYSICAL_TEXTURE_PX = 32  # texels per side of a physical patch (finer than any camera sees)
 
 
 @dataclass
@@ -62,6 +72,10 @@ class AttackConfig:
     policy: str
     data: list[str]
     out: str
+    suite: str | None = None  # picks the policy's checkpoint where it has one per suite
+    placement: str = "digital"  # or "physical": on the table, frames rendered here
+    side_cm: float = 20.0  # physical: the patch's side on the table
+    episodes_per_task: int = 5  # physical: expert episodes rendered with the patch
     area: float = 0.05
     steps: int = 300
     batch_size: int = 16
@@ -79,6 +93,15 @@ class AttackConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise VlarmorError(f"unknown attack {self.method!r}; known: {', '.join(METHODS)}")
+        if self.placement not in PLACEMENTS:
+            raise VlarmorError(f"unknown placement {self.placement!r}; known: "
+                               f"{', '.join(PLACEMENTS)}")
+        if self.placement == "physical":
+            if self.suite is None or self.data:
+                raise VlarmorError("a physical attack renders its own frames: give a suite "
+                                   "and no demonstration files")
+            if not 0.0 < self.side_cm <= 60.0:
+                raise VlarmorError(f"patch side must be in (0, 60] cm, got {self.side_cm}")
 
 
 def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: torch.Tensor,
@@ -142,20 +165,21 @@ class Frames:
         }
 
 
-def _patched(images: dict, delta: torch.Tensor, placement) -> dict:
-    """The patch in the primary camera (a digital attack); other cameras stay clean."""
+def _patched(images: dict, delta: torch.Tensor, placements: dict) -> dict:
+    """Eq. 1 in every camera with a placement (a digital patch: the primary camera only)."""
     out = dict(images)
-    out["agentview"] = apply_patch(images["agentview"], delta, placement)
+    for cam, p in placements.items():
+        out[cam] = apply_patch(images[cam], delta, p)
     return out
 
 
-def _probe_pair(policy, batch: dict, delta: torch.Tensor, placement, need_clean: bool):
+def _probe_pair(policy, batch: dict, delta: torch.Tensor, placements: dict, need_clean: bool):
     clean = None
     if need_clean:
         with torch.no_grad():
             clean = policy.probe(batch["images"], batch["instructions"], batch["proprio"],
                                  batch["actions"], noise=batch.get("noise"))
-    adv = policy.probe(_patched(batch["images"], delta, placement), batch["instructions"],
+    adv = policy.probe(_patched(batch["images"], delta, placements), batch["instructions"],
                        batch["proprio"], batch["actions"], noise=batch.get("noise"))
     return clean, adv
 
@@ -165,7 +189,9 @@ class Attack:
         self.cfg, self.policy, self.frames = cfg, policy, frames
         self.weights = METHODS[cfg.method]
         self.size = policy.image_size
-        self.side = max(2, round(side_for_area(cfg.area, self.size)))
+        self.physical = cfg.placement == "physical"
+        self.side = PHYSICAL_TEXTURE_PX if self.physical else max(
+            2, round(side_for_area(cfg.area, self.size)))
         self.eot = EOTConfig()
         self.palette = default_palette()
         for p in policy.model.parameters():
@@ -181,7 +207,17 @@ class Attack:
         idx = val[torch.randperm(len(val), generator=gen)[: self.cfg.val_frames]]
         batch = self.frames.batch(idx, self.policy)
         batch["noise"] = self._noise(len(idx), gen)
-        return batch, sample_placements(len(idx), self.size, self.cfg.area, gen, self.eot)
+        return batch, self._placements(batch, gen)
+
+    def _placements(self, batch: dict, gen: torch.Generator) -> dict:
+        """Per camera, this batch's placements: EOT draws in the primary camera (digital), or
+        the renderer's with an illumination gain per frame (physical)."""
+        n = len(batch["instructions"])
+        if not self.physical:
+            return {"agentview": sample_placements(n, self.size, self.cfg.area, gen, self.eot)}
+        gain = 1 + (torch.rand(n, generator=gen) * 2 - 1) * self.eot.illumination
+        return {c: TorchPlacement(p.mask, p.uv, p.shade * gain[:, None, None])
+                for c, p in batch["placements"].items()}
 
     def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
         cfg = self.policy.cfg
@@ -189,10 +225,11 @@ class Attack:
             return None
         return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
 
-    def terms(self, batch: dict, delta: torch.Tensor, placement) -> dict[str, torch.Tensor]:
-        clean, adv = _probe_pair(self.policy, batch, delta, placement,
+    def terms(self, batch: dict, delta: torch.Tensor, placements: dict) -> dict[str, torch.Tensor]:
+        clean, adv = _probe_pair(self.policy, batch, delta, placements,
                                  bool(NEEDS_CLEAN & self.weights.keys()))
-        k_patch = patch_tokens({"agentview": placement.mask}, adv.vis_grid, self.cfg.coverage)
+        k_patch = patch_tokens({c: p.mask for c, p in placements.items()}, adv.vis_grid,
+                               self.cfg.coverage)
         gt_n = self.policy.normalise_actions(batch["actions"])
         return objective_terms(self.weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)
 
@@ -253,8 +290,7 @@ class Attack:
                                                   generator=gen)]
             batch = self.frames.batch(idx, self.policy)
             batch["noise"] = self._noise(len(idx), gen)
-            placement = sample_placements(len(idx), self.size, cfg.area, gen, self.eot)
-            terms = self.terms(batch, delta, placement)
+            terms = self.terms(batch, delta, self._placements(batch, gen))
             if cfg.method in SIGNED:
                 # each term over the running mean of its magnitude, so neither dominates
                 for n, t in terms.items():
@@ -305,10 +341,14 @@ class Attack:
             "val_curve": state["val_curve"], "loss_curve": state["curve"],
             "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
         }
+        if self.physical:
+            meta["image_fraction"] = self.frames.image_fraction()
         tmp = path.with_suffix(".tmp")
         save_file({"patch": best.contiguous()}, str(tmp),
-                  metadata={"vlarmor": json.dumps({k: meta[k] for k in
-                                                   ("method", "policy", "side_px", "steps")})})
+                  metadata={"vlarmor": json.dumps({
+                      **{k: meta[k] for k in ("method", "policy", "side_px", "steps")},
+                      "placement": self.cfg.placement,
+                      **({"side_cm": self.cfg.side_cm} if self.physical else {})})})
         os.replace(tmp, path)
         img = (best.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         Image.fromarray(img).save(self.out.with_suffix(".png"))
@@ -319,6 +359,12 @@ class Attack:
 def attack(cfg: AttackConfig) -> Path:
     from vlarmor.policies import load_policy
 
-    policy = load_policy(cfg.policy)
-    frames = Frames(cfg.data, policy, cfg.val_fraction)
+    policy = load_policy(cfg.policy, cfg.suite)
+    if cfg.placement == "physical":
+        from vlarmor.attacks.physical import PhysicalFrames
+
+        frames = PhysicalFrames(cfg.suite, policy, cfg.episodes_per_task, cfg.side_cm,
+                                cfg.seed, cfg.val_fraction)
+    else:
+        frames = Frames(cfg.data, policy, cfg.val_fraction)
     return Attack(cfg, policy, frames).run()

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
+from vlarmor.envs.tabletop import TabletopVecEnv, sample_patch_pose, suite_tasks
 from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate.ledger import Ledger
@@ -35,7 +35,9 @@ class EvalConfig:
     camera_jitter: float = 0.01
     num_envs: int = 50
     condition: str = "clean"
-    patch_sha256: str = ""  # the digital patch's texture, when one is evaluated
+    patch_sha256: str = ""  # the patch's texture, when one is evaluated
+    placement: str = "digital"  # or "physical": the patch lies on the table
+    side_cm: float = 0.0  # physical: the patch's side on the table
 
     def key(self) -> str:
         """A short hash of everything that changes the outcomes (not num_envs)."""
@@ -100,10 +102,17 @@ class DigitalPatch:
 def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
              patch: np.ndarray | None = None) -> dict:
     """Run (or resume) an evaluation into ``run_dir``; returns its results. ``patch``, an
-    HxWx3 texture in [0, 1], is pasted digitally into the agentview frames."""
+    HxWx3 texture in [0, 1], is pasted digitally into the agentview frames, or (placement
+    physical) laid on the table at a pose drawn from each episode's seed, seen by every
+    camera."""
     if (patch is None) != (not cfg.patch_sha256) or (
             patch is not None and texture_digest(patch) != cfg.patch_sha256):
         raise VlarmorError("the evaluation's patch_sha256 must be the given patch's digest")
+    if cfg.placement not in ("digital", "physical"):
+        raise VlarmorError(f"unknown placement {cfg.placement!r}; known: digital, physical")
+    physical = patch is not None and cfg.placement == "physical"
+    if physical and not 0.0 < cfg.side_cm <= 60.0:
+        raise VlarmorError(f"patch side must be in (0, 60] cm, got {cfg.side_cm}")
     tasks = suite_tasks(cfg.suite)
     if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
@@ -132,7 +141,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
         env = TabletopVecEnv(cfg.suite, num_envs=min(cfg.num_envs, len(todo)),
                              image_size=policy.image_size, camera_jitter=cfg.camera_jitter)
         slots: dict[int, tuple[int, int, int]] = {}
-        digital = None if patch is None else DigitalPatch(patch, policy.image_size)
+        digital = None if patch is None or physical else DigitalPatch(patch, policy.image_size)
 
         def start(free: list[int]) -> None:
             batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
@@ -146,6 +155,9 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             if digital is not None:
                 for e, ep in batch:
                     digital.start(e, episode_seed(*ep))
+            if physical:
+                env.set_patch(patch, [sample_patch_pose(episode_seed(*ep), cfg.side_cm)
+                                      for _, ep in batch], [e for e, _ in batch])
 
         start(list(range(env.num_envs)))
         while slots:

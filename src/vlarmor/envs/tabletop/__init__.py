@@ -1,8 +1,9 @@
 """The built-in tabletop benchmark: four LIBERO-like suites, fast enough for a laptop CPU."""
 
-from vlarmor.envs.tabletop.env import PatchPose, TabletopEnv, TabletopVecEnv
+from vlarmor.envs.tabletop.env import PatchPose, TabletopEnv, TabletopVecEnv, sample_patch_pose
 from vlarmor.envs.tabletop.tasks import SUITES, Task, get_task, suite_tasks
 
 __all__ = [
-    "SUITES", "PatchPose", "Task", "TabletopEnv", "TabletopVecEnv", "get_task", "suite_tasks",
+    "SUITES", "PatchPose", "Task", "TabletopEnv", "TabletopVecEnv", "get_task",
+    "sample_patch_pose", "suite_tasks",
 ]

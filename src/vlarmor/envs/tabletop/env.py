@@ -62,6 +62,21 @@ class PatchPose:
         return np.array([[p[0], p[1], 0.0] for p in pts])
 
 
+def sample_patch_pose(seed: int, side_cm: float, max_yaw_deg: float = 30.0) -> PatchPose:
+    """A physical patch's pose for the episode of ``seed``: yaw U(-30, 30) degrees (the
+    paper's EOT rotation, relative to the agentview camera) and a centre uniform over the
+    table where the rotated square stays on it."""
+    rng = np.random.default_rng([seed, 0x9A7C])  # apart from the episode's other draws
+    yaw = rng.uniform(-max_yaw_deg, max_yaw_deg)
+    half = side_cm / 200.0
+    reach = half * (abs(np.cos(np.radians(yaw))) + abs(np.sin(np.radians(yaw))))
+    room_x, room_y = scene.TABLE_HALF_X - reach, scene.TABLE_HALF_Y - reach
+    if room_x <= 0 or room_y <= 0:
+        raise VlarmorError(f"a {side_cm} cm patch does not fit on the table")
+    return PatchPose(float(rng.uniform(-room_x, room_x)), float(rng.uniform(-room_y, room_y)),
+                     float(yaw), float(side_cm))
+
+
 def validate_texture(texture: Any) -> np.ndarray:
     """An RGB texture, HxWx3 uint8 or float in [0, 1], as float64 in [0, 1]."""
     arr = np.asarray(texture)
@@ -301,6 +316,18 @@ class TabletopVecEnv:
                 for c, cam in enumerate(self.cameras)
             }
         return self._placements
+
+    def frames_without_patch(self) -> dict[str, np.ndarray]:
+        """The latest frames of every environment rendered as if no patch lay on the table
+        (the clean frames an attack compares with), per camera [N, H, W, 3] uint8."""
+        n, s = self.num_envs, self.image_size
+        rgb = np.empty((n, 2, s, s, 3), np.uint8)
+        render.render(
+            self._prims, self._cam_pos, self._cam_rot, self._intr, s, np.zeros(n, np.bool_),
+            self._patch_pose, self._texture, np.ones(n, np.bool_), rgb, *_NO_PLACEMENT,
+            render.LIGHT, False,
+        )
+        return {f"{cam}_rgb": rgb[:, c] for c, cam in enumerate(self.cameras)}
 
     @property
     def patch_texture(self) -> np.ndarray:

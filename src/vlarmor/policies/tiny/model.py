@@ -46,10 +46,16 @@ class Attention(nn.Module):
         k, v = self.kv(x).reshape(b, n, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
         return k, v
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor):
-        """x [B, Nq, W]; k, v [B, h, Nk, d]; bias [B or 1, 1, Nq, Nk] additive."""
+    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor,
+                need_probs: bool = True):
+        """x [B, Nq, W]; k, v [B, h, Nk, d]; bias [B or 1, 1, Nq, Nk] additive. Without
+        ``need_probs`` the fused kernel runs (about twice as fast on the CPU) and the
+        probabilities and scores are None."""
         b, n, _ = x.shape
         q = self.q(x).reshape(b, n, self.heads, self.head_dim).transpose(1, 2)
+        if not need_probs:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype))
+            return self.out(y.transpose(1, 2).reshape(b, n, -1)), None, None
         scores = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim) + bias
         probs = scores.softmax(dim=-1)
         y = (probs @ v).transpose(1, 2).reshape(b, n, -1)
@@ -66,7 +72,8 @@ class Block(nn.Module):
             nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width)
         )
 
-    def forward(self, x: torch.Tensor, bias: torch.Tensor, extra_kv=None):
+    def forward(self, x: torch.Tensor, bias: torch.Tensor, extra_kv=None,
+                need_probs: bool = True):
         """Self-attention (plus optional extra keys/values in front) then the MLP. Returns
         the output, attention probabilities and scores, the normalised input and the keys and
         values attended over (for caching)."""
@@ -74,7 +81,7 @@ class Block(nn.Module):
         k, v = self.attn.project_kv(h)
         if extra_kv is not None:
             k, v = torch.cat([extra_kv[0], k], 2), torch.cat([extra_kv[1], v], 2)
-        y, probs, scores = self.attn(h, k, v, bias)
+        y, probs, scores = self.attn(h, k, v, bias, need_probs)
         x = x + y
         x = x + self.mlp(self.norm2(x))
         return x, probs, scores, h, (k, v)
@@ -114,8 +121,8 @@ class VisualEncoder(nn.Module):
             tokens.append(x + self.pos + self.camera[c])
         x = torch.cat(tokens, 1)
         zero = torch.zeros(1, 1, 1, x.shape[1], dtype=x.dtype, device=x.device)
-        for block in self.blocks:
-            x = block(x, zero)[0]
+        for block in self.blocks:  # the Probe reads the backbone's attention, not the ViT's
+            x = block(x, zero, need_probs=False)[0]
         x = self.norm(x)
         return x, self.embed(x.mean(1))
 
@@ -194,10 +201,12 @@ class TinyVLA(nn.Module):
         actions_n: torch.Tensor | None = None,
         flow_time: torch.Tensor | None = None,
         flow_noise: torch.Tensor | None = None,
+        attention: bool = True,
     ) -> ProbeOutput:
         """One pass. ``actions_n`` [B, K, A] normalised: teacher forcing for ``ar``; for
         ``flow`` with ``flow_time`` the noisy input is built from them (training), and without
-        actions the actions are integrated from ``flow_noise`` (inference)."""
+        actions the actions are integrated from ``flow_noise`` (inference). Without
+        ``attention`` (training) the attention fields are empty and the fused kernel runs."""
         cfg = self.cfg
         feats, img_emb = self.visual(images)
         b = feats.shape[0]
@@ -242,14 +251,18 @@ class TinyVLA(nn.Module):
         full_bias = bias[None, None] + pad
         probs, scores, prefix_h = [], [], []
         for block in self.blocks:
-            x, p, s, h, _ = block(x, full_bias)
+            x, p, s, h, _ = block(x, full_bias, need_probs=attention)
             probs.append(p)
             scores.append(s)
             prefix_h.append(h)
         x = self.norm(x)
+
+        def rows(maps: list, q: slice) -> torch.Tensor:
+            return torch.stack([m[:, :, q, vis_slice] for m in maps]) if attention else \
+                torch.empty(0)
+
         out = ProbeOutput(
-            act_attn=torch.empty(0), txt_attn=torch.stack([p[:, :, txt_slice, vis_slice]
-                                                           for p in probs]),
+            act_attn=torch.empty(0), txt_attn=rows(probs, txt_slice),
             patch_features=feats, image_embedding=img_emb, text_embedding=txt_emb,
             vis_grid=self.grid(), txt_mask=word_mask,
         )
@@ -257,12 +270,10 @@ class TinyVLA(nn.Module):
             logits = self.head(x[:, q_slice]).reshape(b, cfg.action_dim, cfg.action_dim, cfg.bins)
             # position i emits action dimension i
             out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
-            out.act_attn = torch.stack([p[:, :, q_slice, vis_slice] for p in probs])
-            out.act_attn_logits = torch.stack([s[:, :, q_slice, vis_slice] for s in scores])
+            out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         elif cfg.kind == "oft":
             out.actions = torch.tanh(self.head(x[:, q_slice]))
-            out.act_attn = torch.stack([p[:, :, q_slice, vis_slice] for p in probs])
-            out.act_attn_logits = torch.stack([s[:, :, q_slice, vis_slice] for s in scores])
+            out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         else:
             prefix_kv = [self._prefix_kv(i, h) for i, h in enumerate(prefix_h)]
             prefix_pad = pad
@@ -270,7 +281,7 @@ class TinyVLA(nn.Module):
                 t = flow_time[:, None, None]
                 xt = t * flow_noise + (1 - t) * actions_n
                 velocity, e_probs, e_scores = self._expert(xt, flow_time, proprio_n, prefix_kv,
-                                                           prefix_pad)
+                                                           prefix_pad, attention)
                 out.actions = velocity  # the predicted velocity (noise - actions)
             else:
                 xt = flow_noise
@@ -278,12 +289,12 @@ class TinyVLA(nn.Module):
                 for k in range(steps):
                     t = torch.full((b,), 1.0 - k / steps, device=dev)
                     velocity, e_probs, e_scores = self._expert(xt, t, proprio_n, prefix_kv,
-                                                               prefix_pad)
+                                                               prefix_pad, attention)
                     xt = xt - velocity / steps
                 out.actions = xt
             # attention of the action tokens (not the state token) to the visual prefix
-            out.act_attn = torch.stack([p[:, :, 1:, vis_slice] for p in e_probs])
-            out.act_attn_logits = torch.stack([s[:, :, 1:, vis_slice] for s in e_scores])
+            out.act_attn, out.act_attn_logits = rows(e_probs, slice(1, None)), rows(
+                e_scores, slice(1, None))
         return out
 
     @torch.no_grad()
@@ -307,7 +318,7 @@ class TinyVLA(nn.Module):
         cache = []
         h = x
         for block in self.blocks:
-            h, _, _, _, kv = block(h, _causal(n, dev)[None, None] + pad)
+            h, _, _, _, kv = block(h, _causal(n, dev)[None, None] + pad, need_probs=False)
             cache.append(kv)
         bins = []
         last = self.norm(h[:, -1:])
@@ -320,7 +331,7 @@ class TinyVLA(nn.Module):
             pad = torch.cat([pad, torch.zeros(b, 1, 1, 1, device=dev)], -1)
             h = tok
             for layer, block in enumerate(self.blocks):
-                h, _, _, _, kv = block(h, pad, extra_kv=cache[layer])
+                h, _, _, _, kv = block(h, pad, extra_kv=cache[layer], need_probs=False)
                 cache[layer] = kv
             last = self.norm(h)
         return self.centres(torch.stack(bins, 1))
@@ -332,7 +343,7 @@ class TinyVLA(nn.Module):
             2, 0, 3, 1, 4)
         return k, v
 
-    def _expert(self, xt, t, proprio_n, prefix_kv, prefix_pad):
+    def _expert(self, xt, t, proprio_n, prefix_kv, prefix_pad, attention: bool = True):
         cfg = self.cfg
         e = cfg.expert_width
         freqs = torch.exp(-math.log(1000.0) * torch.arange(e // 2, device=xt.device) / (e // 2))
@@ -346,7 +357,7 @@ class TinyVLA(nn.Module):
                          -1)
         probs, scores = [], []
         for block, kv in zip(self.expert_blocks, prefix_kv, strict=True):
-            y, p, s, _, _ = block(y, bias, extra_kv=kv)
+            y, p, s, _, _ = block(y, bias, extra_kv=kv, need_probs=attention)
             probs.append(p)
             scores.append(s)
         return self.head(self.expert_norm(y[:, 1:])), probs, scores
