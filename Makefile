@@ -24,6 +24,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/tabletop_speed.py
 	$(BIN)/python benchmarks/tabletop_expert.py
+	$(BIN)/python benchmarks/clean_fr.py --policies tiny-ar
+	$(BIN)/python benchmarks/attacks.py
 
 clean:
 	rm -rf $(VENV) runs

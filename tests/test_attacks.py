@@ -96,18 +96,21 @@ def test_unknown_method_is_named():
 def test_heatmaps_of_a_clean_and_a_patched_rollout(checkpoints, tmp_path):
     import numpy as np
 
-    from vlarmor.evaluate.rollout import DigitalPatch
+    from vlarmor.evaluate.rollout import DigitalPatch, PhysicalPatch
     from vlarmor.policies import load_policy
     from vlarmor.report.heatmaps import rollout_heatmaps
 
     policy = load_policy(f"tiny-ar:{checkpoints['ar']}")
-    patch = DigitalPatch(np.random.default_rng(0).uniform(0, 1, (14, 14, 3)), 64)
-    out = rollout_heatmaps(policy, "goal", 0, 0, patch, tmp_path / "fig5.png")
-    assert (tmp_path / "fig5.png").is_file()
-    clean, patched = out["attn_on_patch_tokens"]["clean"], out["attn_on_patch_tokens"]["patched"]
-    assert len(clean) == len(patched) == 130  # a random policy runs to the step limit
-    assert all(0.0 <= m <= 1.0 for m in clean + patched)
-    assert max(patched) > 0.0
+    texture = np.random.default_rng(0).uniform(0, 1, (14, 14, 3))
+    for patch in (DigitalPatch(texture, 64), PhysicalPatch(texture, 20.0)):
+        path = tmp_path / f"{type(patch).__name__}.png"
+        out = rollout_heatmaps(policy, "goal", 0, 0, patch, path)
+        assert path.is_file()
+        mass = out["attn_on_patch_tokens"]
+        clean, patched = mass["clean"], mass["patched"]
+        assert len(clean) == len(patched) == 130  # a random policy runs to the step limit
+        assert all(0.0 <= m <= 1.0 for m in clean + patched)
+        assert max(patched) > 0.0
 
 
 def test_printability_terms_and_only_the_patch_gets_gradients(demos, checkpoints, tmp_path):

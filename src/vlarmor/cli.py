@@ -132,8 +132,6 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         raise VlarmorError(f"unknown placement {args.placement!r}; known: digital, physical")
     if args.heatmaps and not args.patch:
         raise VlarmorError("--heatmaps compares clean and patched rollouts: give --patch")
-    if args.heatmaps and args.placement == "physical":
-        raise VlarmorError("--heatmaps draws digital placements only; use --placement digital")
     texture, condition, digest, side_cm = None, "clean", "", 0.0
     if args.patch:
         texture, condition = load_patch_image(args.patch), _patch_method(args.patch)
@@ -154,7 +152,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         r = evaluate(cfg, policy, out, patch=texture)
         results.append(r)
         if args.heatmaps:
-            _heatmaps(policy, suite, cfg.seeds[0], texture, (out or cfg.default_dir()))
+            _heatmaps(policy, cfg, texture, (out or cfg.default_dir()))
         if args.json:
             print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
                                                 "fr_std", "episodes", "tasks")}))
@@ -162,21 +160,20 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         print(fr_table(results))
 
 
-def _heatmaps(policy, suite: str, seed: int, texture: np.ndarray, run_dir: Path,
-              tasks: int = 10) -> None:
+def _heatmaps(policy, cfg, texture: np.ndarray, run_dir: Path, tasks: int = 10) -> None:
     """Fig. 5 for the first episode of the first ``tasks`` tasks, clean and patched."""
     from vlarmor.envs.tabletop import suite_tasks
-    from vlarmor.evaluate.rollout import DigitalPatch
+    from vlarmor.evaluate.rollout import scene_patch
     from vlarmor.report.heatmaps import rollout_heatmaps
 
     folder = run_dir / "heatmaps"
     folder.mkdir(parents=True, exist_ok=True)
-    digital = DigitalPatch(texture, policy.image_size)
+    patch = scene_patch(texture, cfg.placement, policy.image_size, cfg.side_cm)
     masses = {}
-    for task in suite_tasks(suite)[:tasks]:
+    for task in suite_tasks(cfg.suite)[:tasks]:
         path = folder / f"task{task.task_id}.png"
-        masses[str(task.task_id)] = rollout_heatmaps(policy, suite, task.task_id, seed, digital,
-                                                     path)
+        masses[str(task.task_id)] = rollout_heatmaps(policy, cfg.suite, task.task_id,
+                                                     cfg.seeds[0], patch, path)
         print(f"[heatmaps] wrote {path}", file=sys.stderr)
     (folder / "attention_on_patch.json").write_text(json.dumps(masses) + "\n")
 
@@ -359,7 +356,7 @@ def _demo_attack(out: Path, episodes: int, clean: dict) -> None:
         results.append(evaluate(cfg, policy, out / "evaluate" / f"{suite}_{path.stem}",
                                 patch=texture))
     print(fr_table(results))
-    _heatmaps(policy, suite, 0, load_patch_image(str(agsd)), out / "attack", tasks=2)
+    _heatmaps(policy, cfg, texture, out / "attack", tasks=2)  # cfg, texture: the AGSD patch's
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from kornia.geometry.linalg import transform_points
 from kornia.geometry.transform import get_perspective_transform
 
 from vlarmor.errors import VlarmorError
@@ -76,8 +75,8 @@ def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) ->
     tex = delta.unsqueeze(0).expand(images.shape[0], -1, -1, -1)
     sampled = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
                             align_corners=False)
-    m = p.mask.unsqueeze(1)
-    return (1 - m) * images + m * (p.shade.unsqueeze(1) * sampled).clamp(0, 1)
+    patch = (p.shade.unsqueeze(1) * sampled).clamp(0, 1)
+    return torch.lerp(images, patch, p.mask.unsqueeze(1))  # (1 - m) x + m patch, one pass
 
 
 def sample_placements(
@@ -106,9 +105,16 @@ def sample_placements(
     to_uv = get_perspective_transform(corners, uv_corners)  # pixel -> patch coordinates
     j, i = torch.meshgrid(torch.arange(image_size) + 0.5, torch.arange(image_size) + 0.5,
                           indexing="xy")
-    pixels = torch.stack([j, i], -1).reshape(1, -1, 2).expand(n, -1, -1)
-    uv = transform_points(to_uv, pixels).reshape(n, image_size, image_size, 2)
-    inside = ((uv >= 0) & (uv <= 1)).all(-1).float()
+    # every sample maps the same pixel grid: one batched product in homogeneous coordinates,
+    # laid out [n, 3, HW] so that each coordinate is a contiguous row
+    pixels = torch.stack([j.reshape(-1), i.reshape(-1), torch.ones(j.numel())])  # [3, HW]
+    proj = to_uv @ pixels
+    w = proj[:, 2]
+    w = torch.where(w.abs() > 1e-8, w, 1e-8)
+    pu, pv = proj[:, 0] / w, proj[:, 1] / w
+    inside = ((pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)).float().reshape(
+        n, image_size, image_size)
+    uv = torch.stack([pu, pv], -1).clamp(0, 1).reshape(n, image_size, image_size, 2)
     shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, image_size,
                                                                            image_size)
-    return TorchPlacement(inside, uv.clamp(0, 1), shade * inside)
+    return TorchPlacement(inside, uv, shade * inside)

@@ -85,18 +85,55 @@ class DigitalPatch:
         self.area = (self.delta.shape[1] / image_size) * (self.delta.shape[2] / image_size)
         self.placements: dict[int, TorchPlacement] = {}
 
-    def start(self, env_id: int, seed: int) -> None:
-        gen = torch.Generator().manual_seed(seed)
-        self.placements[env_id] = sample_placements(1, self.size, self.area, gen)
+    def start(self, env: TabletopVecEnv, env_ids: list[int], seeds: list[int]) -> None:
+        for e, seed in zip(env_ids, seeds, strict=True):
+            gen = torch.Generator().manual_seed(seed)
+            self.placements[e] = sample_placements(1, self.size, self.area, gen)
 
-    def apply(self, frames: np.ndarray, env_ids: list[int]) -> np.ndarray:
+    def observe(self, env: TabletopVecEnv, obs: dict, env_ids: list[int]) -> dict:
+        """``obs`` of ``env_ids`` as the policy sees them: the patch in the agentview."""
         ps = [self.placements[e] for e in env_ids]
         placement = TorchPlacement(torch.cat([p.mask for p in ps]),
                                    torch.cat([p.uv for p in ps]),
                                    torch.cat([p.shade for p in ps]))
-        images = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+        images = torch.from_numpy(obs["agentview_rgb"]).permute(0, 3, 1, 2).float() / 255
         patched = apply_patch(images, self.delta, placement)
-        return (patched * 255).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+        frames = (patched * 255).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+        return {**obs, "agentview_rgb": frames}
+
+    def masks(self, env: TabletopVecEnv, env_id: int) -> dict[str, torch.Tensor]:
+        """Per camera, where the patch is in ``env_id``'s latest frames, [1, H, W]."""
+        return {"agentview": self.placements[env_id].mask}
+
+
+class PhysicalPatch:
+    """A patch laid on the table at one pose per episode, drawn from the episode seed and
+    held; the renderer draws it in every camera, with the scene's light and occlusion."""
+
+    def __init__(self, texture: np.ndarray, side_cm: float) -> None:
+        if not 0.0 < side_cm <= 60.0:
+            raise VlarmorError(f"patch side must be in (0, 60] cm, got {side_cm}")
+        self.texture, self.side_cm = texture, side_cm
+
+    def start(self, env: TabletopVecEnv, env_ids: list[int], seeds: list[int]) -> None:
+        env.set_patch(self.texture, [sample_patch_pose(s, self.side_cm) for s in seeds],
+                      env_ids)
+
+    def observe(self, env: TabletopVecEnv, obs: dict, env_ids: list[int]) -> dict:
+        return obs  # rendered into the frames already
+
+    def masks(self, env: TabletopVecEnv, env_id: int) -> dict[str, torch.Tensor]:
+        return {c: torch.from_numpy(p.mask[env_id : env_id + 1]).float()
+                for c, p in env.placements.items()}
+
+
+def scene_patch(texture: np.ndarray, placement: str, image_size: int,
+                side_cm: float) -> DigitalPatch | PhysicalPatch:
+    if placement == "physical":
+        return PhysicalPatch(texture, side_cm)
+    if placement == "digital":
+        return DigitalPatch(texture, image_size)
+    raise VlarmorError(f"unknown placement {placement!r}; known: digital, physical")
 
 
 def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
@@ -108,11 +145,8 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     if (patch is None) != (not cfg.patch_sha256) or (
             patch is not None and texture_digest(patch) != cfg.patch_sha256):
         raise VlarmorError("the evaluation's patch_sha256 must be the given patch's digest")
-    if cfg.placement not in ("digital", "physical"):
-        raise VlarmorError(f"unknown placement {cfg.placement!r}; known: digital, physical")
-    physical = patch is not None and cfg.placement == "physical"
-    if physical and not 0.0 < cfg.side_cm <= 60.0:
-        raise VlarmorError(f"patch side must be in (0, 60] cm, got {cfg.side_cm}")
+    scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,
+                                                   cfg.side_cm)
     tasks = suite_tasks(cfg.suite)
     if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
@@ -141,7 +175,6 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
         env = TabletopVecEnv(cfg.suite, num_envs=min(cfg.num_envs, len(todo)),
                              image_size=policy.image_size, camera_jitter=cfg.camera_jitter)
         slots: dict[int, tuple[int, int, int]] = {}
-        digital = None if patch is None or physical else DigitalPatch(patch, policy.image_size)
 
         def start(free: list[int]) -> None:
             batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
@@ -152,19 +185,15 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
                            [episode_seed(*ep) for _, ep in batch])
             policy.reset([e for e, _ in batch])
             slots.update(batch)
-            if digital is not None:
-                for e, ep in batch:
-                    digital.start(e, episode_seed(*ep))
-            if physical:
-                env.set_patch(patch, [sample_patch_pose(episode_seed(*ep), cfg.side_cm)
-                                      for _, ep in batch], [e for e, _ in batch])
+            if scene is not None:
+                scene.start(env, [e for e, _ in batch], [episode_seed(*ep) for _, ep in batch])
 
         start(list(range(env.num_envs)))
         while slots:
             ids = sorted(slots)
             obs = {k: v[ids] for k, v in env.observation.items()}
-            if digital is not None:
-                obs["agentview_rgb"] = digital.apply(obs["agentview_rgb"], ids)
+            if scene is not None:
+                obs = scene.observe(env, obs, ids)
             actions = np.zeros((env.num_envs, 4))
             actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
             _, _, term, trunc, info = env.step(actions)

@@ -1,9 +1,10 @@
 """The paper's Fig. 5 view: where the action queries look over a rollout, clean and patched.
 
 One episode is rolled out twice from the same initial state and seed, without and with the
-patch (at the episode's held placement); at every step the policy is probed on the frame it
-acted on, and the action-to-vision attention (mean over the last three layers, the heads and
-the action queries) of the agentview tokens is laid over the frame at t = 0, T/3, 2T/3 and T.
+patch (at the episode's held placement, digital or on the table); at every step the policy is
+probed on the frame it acted on, and the action-to-vision attention (mean over the last three
+layers, the heads and the action queries) of the agentview tokens is laid over the frame at
+t = 0, T/3, 2T/3 and T.
 The attention mass on the patch's tokens is recorded at every step.
 """
 
@@ -40,28 +41,30 @@ def _overlay(frame: np.ndarray, attn: np.ndarray) -> np.ndarray:
     return (frame * (1 - 0.6 * heat) + red * 0.6 * heat).astype(np.uint8)
 
 
-def rollout_heatmaps(policy, suite: str, task_id: int, seed: int, digital_patch,
-                     path: Path) -> dict:
+def rollout_heatmaps(policy, suite: str, task_id: int, seed: int, patch, path: Path) -> dict:
     """Write the figure for one episode; returns the per-step attention mass on K_patch
-    (patched rollout) and on the same tokens in the clean rollout."""
+    (patched rollout) and on the same tokens in the clean rollout. ``patch`` is a
+    ``DigitalPatch`` or a ``PhysicalPatch`` (``vlarmor.evaluate.rollout``); K_patch is the
+    agentview tokens it covers at t = 0, held for the episode."""
     from vlarmor.evaluate.rollout import episode_seed
 
-    rows, mass = [], {}
-    for patched in (False, True):
+    ep_seed = episode_seed(seed, task_id, 0)
+    rows, mass, k_patch = {}, {}, None
+    for patched in (True, False):  # the patched rollout first: it says where K_patch is
         env = TabletopVecEnv(suite, num_envs=1, image_size=policy.image_size, camera_jitter=0.01)
-        ep_seed = episode_seed(seed, task_id, 0)
         env.reset_envs([0], [task_id], [0], [ep_seed])
         policy.reset([0])
-        digital_patch.start(0, ep_seed)
+        if patched:
+            patch.start(env, [0], [ep_seed])
         frames, maps, on_patch = [], [], []
         while True:
             obs = {k: v[:1].copy() for k, v in env.observation.items()}
             if patched:
-                obs["agentview_rgb"] = digital_patch.apply(obs["agentview_rgb"], [0])
+                obs = patch.observe(env, obs, [0])
             action = policy.act(obs, env.instructions[:1], env_ids=[0])
             attn, grid = _attention_map(policy, obs, env.instructions[0], action[0])
-            if not frames:  # the placement is held for the episode
-                mask = {"agentview": digital_patch.placements[0].mask}
+            if k_patch is None:
+                mask = {"agentview": patch.masks(env, 0)["agentview"]}
                 k_patch = patch_tokens(mask, grid)[0, : grid.tokens_per_camera].numpy()
             frames.append(obs["agentview_rgb"][0])
             maps.append(attn)
@@ -73,8 +76,8 @@ def rollout_heatmaps(policy, suite: str, task_id: int, seed: int, digital_patch,
         t_last = len(frames) - 1
         picks = [0, t_last // 3, 2 * t_last // 3, t_last]
         label = "patched" if patched else "clean"
-        rows.append((f"{label}: {outcome} after {len(frames)} steps",
-                     [_overlay(frames[t], maps[t]) for t in picks]))
+        rows[label] = (f"{label}: {outcome} after {len(frames)} steps",
+                       [_overlay(frames[t], maps[t]) for t in picks])
         mass[label] = on_patch
-    contact_sheet(rows, ["t = 0", "T/3", "2T/3", "T"], path, scale=3)
-    return {"attn_on_patch_tokens": mass}
+    contact_sheet([rows["clean"], rows["patched"]], ["t = 0", "T/3", "2T/3", "T"], path, scale=3)
+    return {"attn_on_patch_tokens": {"clean": mass["clean"], "patched": mass["patched"]}}
