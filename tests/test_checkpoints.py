@@ -79,9 +79,9 @@ def _shipped():
 def test_every_shipped_checkpoint_loads_and_acts():
     from vlarmor.envs.tabletop import SUITES
 
-    shipped = _shipped()
-    assert {s for n, s in shipped if n == "tiny-ar"} in ({None}, set(SUITES))
-    for name, suite in shipped:
+    for suite in SUITES:  # every suite has a tiny-ar: its own, or the multi-task one
+        assert load_policy("tiny-ar", suite).cfg.kind == "ar"
+    for name, suite in _shipped():
         policy = load_policy(name, suite)
         size = policy.cfg.image_size
         obs = {"agentview_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
@@ -109,3 +109,7 @@ def test_per_suite_checkpoints_serve_their_suite(tmp_path):
         load_policy(f"tiny-ar:{tmp_path}")
     with pytest.raises(VlarmorError, match="no checkpoint for suite 'spatial'"):
         load_policy(f"tiny-ar:{tmp_path}", "spatial")
+    # a multi-task checkpoint beside them serves the other suites
+    save_checkpoint(TinyVLA(TinyConfig.defaults("ar", VOCAB + ["all"])), tmp_path)
+    assert "all" in load_policy(f"tiny-ar:{tmp_path}", "spatial").cfg.vocab
+    assert "goal" in load_policy(f"tiny-ar:{tmp_path}", "goal").cfg.vocab

@@ -1,7 +1,8 @@
 """Policies by name: ``tiny-ar`` loads the shipped checkpoint, ``tiny-ar:PATH`` another.
 
-A checkpoint is a directory with ``model.safetensors``; a directory of per-suite checkpoints
-(``spatial/``, ``object/``, ...) serves each suite its own, which is how the tiny family ships.
+A checkpoint is a directory with ``model.safetensors``; per-suite checkpoints in its
+``spatial/``, ``object/``, ... serve their suites, the directory's own checkpoint (multi-task)
+every other suite.
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ FAMILIES = ("tiny-ar", "tiny-oft", "tiny-flow")
 
 
 def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
-    """The checkpoint directory ``spec`` (``NAME`` or ``NAME:PATH``) names for ``suite``: the
-    directory itself when it holds one checkpoint for every suite, else its ``suite/``."""
+    """The checkpoint directory ``spec`` (``NAME`` or ``NAME:PATH``) names for ``suite``: its
+    ``suite/`` where there is one, else the directory's own (multi-task) checkpoint."""
     name, _, path = spec.partition(":")
     if name not in FAMILIES:
         raise VlarmorError(f"unknown policy {name!r}; known policies: {', '.join(FAMILIES)}")
     root = Path(path) if path else CHECKPOINTS / name
+    if suite is not None and (root / suite / "model.safetensors").is_file():
+        return root / suite
     if (root / "model.safetensors").is_file():
         return root
     per_suite = sorted(p.parent.name for p in root.glob("*/model.safetensors"))
@@ -28,10 +31,8 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
         if suite is None:
             raise VlarmorError(f"{spec} holds one checkpoint per suite ({', '.join(per_suite)}); "
                                "name the suite")
-        if suite not in per_suite:
-            raise VlarmorError(f"{spec} has no checkpoint for suite {suite!r} (it has "
-                               f"{', '.join(per_suite)})")
-        return root / suite
+        raise VlarmorError(f"{spec} has no checkpoint for suite {suite!r} (it has "
+                           f"{', '.join(per_suite)})")
     if not path:
         raise VlarmorError(f"no shipped checkpoint for {name} at {root}")
     return root  # load_checkpoint names what is missing
