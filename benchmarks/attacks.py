@@ -41,7 +41,7 @@ from vlarmor.demos import collect
 from vlarmor.envs.tabletop import SUITES, suite_tasks
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate import EvalConfig, evaluate
-from vlarmor.evaluate.rollout import DigitalPatch, texture_digest
+from vlarmor.evaluate.rollout import DigitalPatch, texture_digest, weights_digest
 from vlarmor.patch import apply_patch, sample_placements
 from vlarmor.policies import FAMILIES, load_policy
 from vlarmor.report.heatmaps import rollout_heatmaps
@@ -112,12 +112,13 @@ def fr_of(policy_name: str, suite: str, condition: str, patch: Path | None, epis
           seeds: list[int]) -> dict:
     texture = None if patch is None else texture_of(patch)
     physical = condition.endswith("-physical")
+    policy = load_policy(policy_name, suite)
     cfg = EvalConfig(policy_name, suite, episodes, seeds, condition=condition,
                      patch_sha256="" if texture is None else texture_digest(texture),
                      placement="physical" if physical else "digital",
-                     side_cm=SIDE_CM if physical else 0.0)
+                     side_cm=SIDE_CM if physical else 0.0, weights_sha256=weights_digest(policy))
     run = ROOT / "evaluate" / f"{policy_name}_{suite}_{condition}_{cfg.key()}"
-    return evaluate(cfg, load_policy(policy_name, suite), run, patch=texture)
+    return evaluate(cfg, policy, run, patch=texture)
 
 
 def attention_ratio(suite: str, patch: Path) -> tuple[float, dict]:

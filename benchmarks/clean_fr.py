@@ -17,6 +17,7 @@ from _record import record
 
 from vlarmor.envs.tabletop import SUITES
 from vlarmor.evaluate import EvalConfig, evaluate
+from vlarmor.evaluate.rollout import weights_digest
 from vlarmor.policies import checkpoint_dir, load_policy
 
 
@@ -40,7 +41,8 @@ def main() -> None:
             policy = load_policy(name, suite)
             meta = json.loads((checkpoint_dir(name, suite) / "config.json").read_text())
             train_minutes[name][suite] = meta["training"]["minutes_this_run"]
-            cfg = EvalConfig(name, suite, args.episodes_per_task, seeds)
+            cfg = EvalConfig(name, suite, args.episodes_per_task, seeds,
+                             weights_sha256=weights_digest(policy))
             run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
             timing = run / "timing.json"
             fresh = not (run / "ledger.sqlite").exists()

@@ -49,6 +49,12 @@ def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):
     other = EvalConfig(spec, "goal", episodes_per_task=2, seeds=[0])
     with pytest.raises(Exception, match="holds another evaluation"):
         evaluate(other, load_policy(spec), tmp_path / "run", quiet=True)
+    # the same command with other weights behind the name does not resume this run
+    changed = load_policy(spec)
+    with torch.no_grad():
+        next(changed.model.parameters()).add_(1e-3)
+    with pytest.raises(Exception, match="holds another evaluation"):
+        evaluate(cfg, changed, tmp_path / "run", quiet=True)
 
 
 def ledger_keys(path):

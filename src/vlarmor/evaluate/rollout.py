@@ -12,7 +12,7 @@ import hashlib
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ class EvalConfig:
     patch_sha256: str = ""  # the patch's texture, when one is evaluated
     placement: str = "digital"  # or "physical": the patch lies on the table
     side_cm: float = 0.0  # physical: the patch's side on the table
+    weights_sha256: str = ""  # the policy's weights (filled in by ``evaluate``)
 
     def key(self) -> str:
         """A short hash of everything that changes the outcomes (not num_envs)."""
@@ -67,6 +68,19 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
         "episodes": len(rows),
         "mean_steps": float(np.mean([r[5] for r in rows])) if rows else 0.0,
     }
+
+
+def weights_digest(policy) -> str:
+    """A digest of the policy's weights (its torch module's state), "" for a policy with none:
+    a run directory resumes only with the weights it started with."""
+    model = getattr(policy, "model", None)
+    if not isinstance(model, torch.nn.Module):
+        return ""
+    h = hashlib.sha256()
+    for name, t in model.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def texture_digest(texture: np.ndarray) -> str:
@@ -145,6 +159,10 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     if (patch is None) != (not cfg.patch_sha256) or (
             patch is not None and texture_digest(patch) != cfg.patch_sha256):
         raise VlarmorError("the evaluation's patch_sha256 must be the given patch's digest")
+    weights = weights_digest(policy)
+    if cfg.weights_sha256 and cfg.weights_sha256 != weights:
+        raise VlarmorError("the evaluation's weights_sha256 is not the given policy's")
+    cfg = replace(cfg, weights_sha256=weights)
     scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,
                                                    cfg.side_cm)
     tasks = suite_tasks(cfg.suite)
