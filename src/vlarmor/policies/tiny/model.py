@@ -100,13 +100,27 @@ def conv_stem(patch_size: int, width: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def sincos_positions(grid: int, width: int) -> torch.Tensor:
+    """Fixed 2D sine-cosine embeddings of a grid x grid token layout, [1, grid^2, width]: a
+    quarter of the channels each for sin x, cos x, sin y, cos y over geometric frequencies."""
+    y, x = torch.meshgrid(torch.arange(grid, dtype=torch.float32),
+                          torch.arange(grid, dtype=torch.float32), indexing="ij")
+    quarter = width // 4
+    omega = 1.0 / 10000 ** (torch.arange(quarter) / quarter)
+    ox, oy = x.reshape(-1, 1) * omega, y.reshape(-1, 1) * omega
+    return torch.cat([ox.sin(), ox.cos(), oy.sin(), oy.cos()], 1)[None]
+
+
 class VisualEncoder(nn.Module):
     """A small ViT over patch tokens of each camera (shared weights, a camera embedding)."""
 
     def __init__(self, cfg: TinyConfig) -> None:
         super().__init__()
         self.patch = conv_stem(cfg.patch_size, cfg.width)
-        self.pos = nn.Parameter(torch.randn(1, cfg.grid * cfg.grid, cfg.width) * 0.02)
+        # learnt, but started from sine-cosine positions: with a small random start the ViT
+        # barely knows where a token is, and the policy cannot find a target the agentview alone
+        # shows (a carried bowl blinds the wrist camera)
+        self.pos = nn.Parameter(sincos_positions(cfg.grid, cfg.width))
         self.camera = nn.Parameter(torch.randn(len(cfg.cameras), 1, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.vit_depth))
         self.norm = nn.LayerNorm(cfg.width)
