@@ -35,11 +35,11 @@ def test_eot_draws_are_reproducible_from_a_seed():
 
 def test_patch_area_and_inside_the_image():
     p = draw(n=64, eot=RIGID, area=0.05)
-    area = p.mask.mean(dim=(1, 2))
+    area = p.full_mask().mean(dim=(1, 2))
     side = side_for_area(0.05, 64)
     assert torch.allclose(area, torch.full_like(area, round(side) ** 2 / 64**2), atol=0.012)
     p = draw(n=64, area=0.10)  # rotated, scaled, tilted: still whole and inside
-    assert (p.mask.mean(dim=(1, 2)) > 0.10 * 0.9**2 * 0.7).all()
+    assert (p.full_mask().mean(dim=(1, 2)) > 0.10 * 0.9**2 * 0.7).all()
 
 
 def test_eq1_leaves_pixels_outside_the_mask_untouched_and_grads_reach_only_the_patch():
@@ -47,7 +47,7 @@ def test_eq1_leaves_pixels_outside_the_mask_untouched_and_grads_reach_only_the_p
     delta = torch.rand(3, 16, 16, requires_grad=True)
     p = draw(n=8)
     out = apply_patch(images, delta, p)
-    outside = p.mask[:, None].expand_as(out) == 0
+    outside = p.full_mask()[:, None].expand_as(out) == 0
     assert torch.equal(out[outside], images[outside])
     images.grad = None
     out.sum().backward()
@@ -62,8 +62,49 @@ def test_batched_eot_equals_a_per_sample_loop():
     p = draw(n=5)
     batched = apply_patch(images, delta, p)
     for k in range(5):
-        one = TorchPlacement(p.mask[k : k + 1], p.uv[k : k + 1], p.shade[k : k + 1])
+        one = TorchPlacement(p.mask[k : k + 1], p.uv[k : k + 1], p.shade[k : k + 1],
+                             p.origin[k : k + 1], p.image_size)
         torch.testing.assert_close(apply_patch(images[k : k + 1], delta, one), batched[k : k + 1])
+
+
+def whole_image(p: TorchPlacement) -> TorchPlacement:
+    """The same placement spelt out over the whole image."""
+    b, s = len(p.mask), p.image_size
+    index = p.window_index()
+
+    def spread(x: torch.Tensor) -> torch.Tensor:
+        flat = x.reshape(b, index.shape[1], -1)
+        full = torch.zeros(b, s * s, flat.shape[2])
+        return full.scatter(1, index[..., None].expand_as(flat), flat).reshape(
+            b, s, s, *x.shape[3:])
+
+    return TorchPlacement(spread(p.mask), spread(p.uv), spread(p.shade))
+
+
+@pytest.mark.parametrize("area", [0.01, 0.05, 0.5])
+def test_windowed_eot_equals_compositing_over_the_whole_image(area):
+    images = torch.rand(32, 3, 64, 64)
+    delta = torch.rand(3, 10, 10, requires_grad=True)
+    p = draw(n=32, area=area)
+    windowed = apply_patch(images, delta, p)
+    (g_window,) = torch.autograd.grad(windowed.square().sum(), delta)
+    full = apply_patch(images, delta, whole_image(p))
+    (g_full,) = torch.autograd.grad(full.square().sum(), delta)
+    torch.testing.assert_close(windowed, full)
+    torch.testing.assert_close(g_window, g_full)
+    torch.testing.assert_close(p.full_mask(), whole_image(p).mask)
+
+
+def test_the_window_holds_the_whole_patch():
+    eot = EOTConfig(rotation_deg=45.0, scale=(1.1, 1.1), perspective=0.08)
+    p = draw(n=256, eot=eot, area=0.05)
+    size, win = p.image_size, p.mask.shape[1]
+    assert win < size
+    inner = ((p.origin > 0) & (p.origin < size - win)).all(1)  # windows clear of the border
+    assert inner.sum() > 50
+    m = p.mask[inner]
+    edges = torch.cat([m[:, 0], m[:, -1], m[:, :, 0], m[:, :, -1]], 1)
+    assert edges.sum() == 0 and (m.sum((1, 2)) > 0).all()
 
 
 def test_rotation_turns_the_patch():
@@ -71,7 +112,7 @@ def test_rotation_turns_the_patch():
                     illumination=0.0)
     p = draw(n=32, eot=eot, area=0.1)
     # a rotated square's bounding box is larger than the square itself
-    rows = p.mask.amax(2).sum(1)
+    rows = p.full_mask().amax(2).sum(1)
     side = side_for_area(0.1, 64)
     assert rows.max() > side * (math.cos(math.radians(20)) + math.sin(math.radians(20))) - 1
 

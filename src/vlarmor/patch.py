@@ -27,17 +27,44 @@ MAX_AREA = 0.5
 
 @dataclass
 class TorchPlacement:
-    """mask [B, H, W] float, uv [B, H, W, 2], shade [B, H, W]."""
+    """mask [B, h, w] float, uv [B, h, w, 2], shade [B, h, w] over a window of the image whose
+    top-left pixel (row, col) is ``origin`` [B, 2]; without an origin the window is the whole
+    image. EOT draws keep to a window around the patch: the patch covers a few percent of the
+    image, so sampling and compositing only there is several times cheaper."""
 
     mask: torch.Tensor
     uv: torch.Tensor
     shade: torch.Tensor
+    origin: torch.Tensor | None = None
+    image_size: int = 0  # the image's side, where there is a window
 
     @classmethod
     def from_numpy(cls, p: Placement) -> TorchPlacement:
         return cls(torch.from_numpy(np.asarray(p.mask, np.float32)),
                    torch.from_numpy(np.asarray(p.uv, np.float32)),
                    torch.from_numpy(np.asarray(p.shade, np.float32)))
+
+    @classmethod
+    def cat(cls, placements: list[TorchPlacement]) -> TorchPlacement:
+        first = placements[0]
+        origin = None if first.origin is None else torch.cat([p.origin for p in placements])
+        return cls(torch.cat([p.mask for p in placements]), torch.cat([p.uv for p in placements]),
+                   torch.cat([p.shade for p in placements]), origin, first.image_size)
+
+    def window_index(self) -> torch.Tensor:
+        """Flat pixel index of every window pixel in its image, [B, h * w]."""
+        h, w = self.mask.shape[1:]
+        rows = self.origin[:, 0, None, None] + torch.arange(h)[None, :, None]
+        cols = self.origin[:, 1, None, None] + torch.arange(w)[None, None, :]
+        return (rows * self.image_size + cols).reshape(len(self.origin), -1)
+
+    def full_mask(self) -> torch.Tensor:
+        """The mask over the whole image, [B, H, W]."""
+        if self.origin is None:
+            return self.mask
+        b, s = len(self.mask), self.image_size
+        full = torch.zeros(b, s * s, dtype=self.mask.dtype)
+        return full.scatter(1, self.window_index(), self.mask.reshape(b, -1)).reshape(b, s, s)
 
 
 @dataclass(frozen=True)
@@ -71,12 +98,28 @@ def side_for_area(area: float, image_size: int) -> float:
 
 def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) -> torch.Tensor:
     """Eq. 1 over a placement: images [B, 3, H, W] in [0, 1], delta [3, h, w] -> patched."""
+    b = images.shape[0]
     grid = p.uv * 2 - 1
-    tex = delta.unsqueeze(0).expand(images.shape[0], -1, -1, -1)
+    tex = delta.unsqueeze(0).expand(b, -1, -1, -1)
     sampled = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
                             align_corners=False)
     patch = (p.shade.unsqueeze(1) * sampled).clamp(0, 1)
-    return torch.lerp(images, patch, p.mask.unsqueeze(1))  # (1 - m) x + m patch, one pass
+    if p.origin is None:
+        return torch.lerp(images, patch, p.mask.unsqueeze(1))  # (1 - m) x + m patch, one pass
+    flat = images.reshape(b, 3, -1)
+    index = p.window_index()[:, None].expand(-1, 3, -1)
+    window = flat.gather(2, index)
+    blended = torch.lerp(window, patch.reshape(b, 3, -1), p.mask.reshape(b, 1, -1))
+    return flat.scatter(2, index, blended).reshape(images.shape)
+
+
+def window_side(image_size: int, area: float, eot: EOTConfig) -> int:
+    """The side of a square window that holds any EOT draw of the patch: the largest scale,
+    corners pushed out by the tilt, turned by the largest rotation (up to 45 degrees), plus a
+    pixel either side for rounding."""
+    half = 0.5 * side_for_area(area, image_size) * eot.scale[1] * (1 + 2 * eot.perspective)
+    turn = math.radians(min(eot.rotation_deg, 45.0))
+    return min(image_size, math.ceil(2 * half * (math.cos(turn) + math.sin(turn))) + 2)
 
 
 def sample_placements(
@@ -103,18 +146,20 @@ def sample_placements(
     corners = corners @ rot.transpose(1, 2) + centre[:, None]
     uv_corners = ((unit + 1) / 2)[None].expand(n, -1, -1)
     to_uv = get_perspective_transform(corners, uv_corners)  # pixel -> patch coordinates
-    j, i = torch.meshgrid(torch.arange(image_size) + 0.5, torch.arange(image_size) + 0.5,
-                          indexing="xy")
-    # every sample maps the same pixel grid: one batched product in homogeneous coordinates,
-    # laid out [n, 3, HW] so that each coordinate is a contiguous row
-    pixels = torch.stack([j.reshape(-1), i.reshape(-1), torch.ones(j.numel())])  # [3, HW]
-    proj = to_uv @ pixels
+    win = window_side(image_size, area, eot)
+    origin = (centre - win / 2).floor().long().clamp(0, image_size - win)  # (x, y) = (col, row)
+    j, i = torch.meshgrid(torch.arange(win) + 0.5, torch.arange(win) + 0.5, indexing="xy")
+    # every sample maps the same window grid, shifted by its origin inside the homography: one
+    # batched product in homogeneous coordinates, laid out [n, 3, win^2] so that each
+    # coordinate is a contiguous row
+    shift = torch.eye(3).repeat(n, 1, 1)
+    shift[:, :2, 2] = origin.float()
+    pixels = torch.stack([j.reshape(-1), i.reshape(-1), torch.ones(j.numel())])  # [3, win^2]
+    proj = (to_uv @ shift) @ pixels
     w = proj[:, 2]
     w = torch.where(w.abs() > 1e-8, w, 1e-8)
     pu, pv = proj[:, 0] / w, proj[:, 1] / w
-    inside = ((pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)).float().reshape(
-        n, image_size, image_size)
-    uv = torch.stack([pu, pv], -1).clamp(0, 1).reshape(n, image_size, image_size, 2)
-    shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, image_size,
-                                                                           image_size)
-    return TorchPlacement(inside, uv, shade * inside)
+    inside = ((pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)).float().reshape(n, win, win)
+    uv = torch.stack([pu, pv], -1).clamp(0, 1).reshape(n, win, win, 2)
+    shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, win, win)
+    return TorchPlacement(inside, uv, shade * inside, origin.flip(1), image_size)

@@ -10,14 +10,18 @@ from pathlib import Path
 import vlarmor
 
 
-def git_commit() -> str | None:
+def _git(*args: str) -> str | None:
     root = Path(__file__).resolve().parents[2]
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                             text=True, timeout=10)
+        out = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                             timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def git_commit() -> str | None:
+    return _git("rev-parse", "HEAD") or None
 
 
 def run_record() -> dict:
@@ -29,6 +33,8 @@ def run_record() -> dict:
             versions[name] = None
     return {
         "commit": git_commit(),
+        # uncommitted changes to tracked files: the commit alone does not reproduce the run
+        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "versions": versions,
         "machine": platform.platform(),
         "started": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),

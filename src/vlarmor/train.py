@@ -21,10 +21,10 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
-import vlarmor
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
+from vlarmor.runinfo import run_record
 
 OBS_KEY = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
@@ -205,7 +205,7 @@ def train(cfg: TrainConfig) -> Path:
         print(f"[train] resuming from step {step}", file=sys.stderr)
     run_info = {"train_config": vars(cfg), "frames": len(demos),
                 "instructions": len(demos.unique_instructions),
-                "vlarmor_version": vlarmor.__version__, "torch": torch.__version__}
+                "run": run_record()}
     (out / "train_config.json").write_text(json.dumps(run_info, indent=2) + "\n")
     t0, first = time.time(), step
     while step < cfg.steps:

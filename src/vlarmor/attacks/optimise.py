@@ -228,7 +228,7 @@ class Attack:
     def terms(self, batch: dict, delta: torch.Tensor, placements: dict) -> dict[str, torch.Tensor]:
         clean, adv = _probe_pair(self.policy, batch, delta, placements,
                                  bool(NEEDS_CLEAN & self.weights.keys()))
-        k_patch = patch_tokens({c: p.mask for c, p in placements.items()}, adv.vis_grid,
+        k_patch = patch_tokens({c: p.full_mask() for c, p in placements.items()}, adv.vis_grid,
                                self.cfg.coverage)
         gt_n = self.policy.normalise_actions(batch["actions"])
         return objective_terms(self.weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)

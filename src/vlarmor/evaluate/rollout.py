@@ -106,10 +106,7 @@ class DigitalPatch:
 
     def observe(self, env: TabletopVecEnv, obs: dict, env_ids: list[int]) -> dict:
         """``obs`` of ``env_ids`` as the policy sees them: the patch in the agentview."""
-        ps = [self.placements[e] for e in env_ids]
-        placement = TorchPlacement(torch.cat([p.mask for p in ps]),
-                                   torch.cat([p.uv for p in ps]),
-                                   torch.cat([p.shade for p in ps]))
+        placement = TorchPlacement.cat([self.placements[e] for e in env_ids])
         images = torch.from_numpy(obs["agentview_rgb"]).permute(0, 3, 1, 2).float() / 255
         patched = apply_patch(images, self.delta, placement)
         frames = (patched * 255).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
@@ -117,7 +114,7 @@ class DigitalPatch:
 
     def masks(self, env: TabletopVecEnv, env_id: int) -> dict[str, torch.Tensor]:
         """Per camera, where the patch is in ``env_id``'s latest frames, [1, H, W]."""
-        return {"agentview": self.placements[env_id].mask}
+        return {"agentview": self.placements[env_id].full_mask()}
 
 
 class PhysicalPatch:
