@@ -21,7 +21,10 @@ Patches and evaluations live in ``runs/benchmarks/attacks/`` and resume: a kille
 started again with the same command, continues with nothing lost or counted twice.
 
     python benchmarks/attacks.py [--suites spatial,object,goal,long] [--episodes-per-task 50]
-                                 [--seeds 0,1,2] [--repeats 7]
+                                 [--seeds 0,1,2] [--repeats 7] [--speed-only]
+
+``--speed-only`` records ``eot_speedup`` and ``attack_minutes`` alone (minutes, where the
+whole benchmark takes CPU-hours).
 """
 
 from __future__ import annotations
@@ -143,10 +146,21 @@ def main() -> None:
     parser.add_argument("--episodes-per-task", type=int, default=50)
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--speed-only", action="store_true",
+                        help="only the EOT speed-up and the time of one AGSD attack")
     args = parser.parse_args()
     suites = args.suites.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     speedup, eot_ms = eot_speed(args.repeats)
+    if args.speed_only:
+        craft("agsd", suites[0])
+        minutes = float((ROOT / "patches" / suites[0] / "agsd.minutes").read_text())
+        record("attacks", {"eot_speedup": round(speedup, 2), "attack_minutes": round(minutes, 3)},
+               {"eot_ms": eot_ms, "eot_batch": BATCH, "image_size": SIZE, "area": AREA,
+                "repeats": args.repeats, "threads": torch.get_num_threads(),
+                "attack": {"method": "agsd", "policy": "tiny-ar", "suite": suites[0]},
+                "note": "--speed-only: Table I, the mechanism and the area sweep not run"})
+        return
 
     policies, missing = [], {}
     for name in FAMILIES:
