@@ -16,6 +16,7 @@ from pathlib import Path
 from _record import record
 
 from vlarmor.envs.tabletop import SUITES
+from vlarmor.errors import VlarmorError
 from vlarmor.evaluate import EvalConfig, evaluate
 from vlarmor.evaluate.rollout import weights_digest
 from vlarmor.policies import checkpoint_dir, load_policy
@@ -34,11 +35,17 @@ def main() -> None:
     train_minutes: dict[str, dict[str, float]] = {}
     eval_minutes: dict[str, dict[str, float]] = {}
     tasks: dict[str, dict[str, dict]] = {}
+    missing: dict[str, dict[str, str]] = {}
     for name in args.policies.split(","):
         fr[name], fr_std[name], eval_minutes[name], tasks[name] = {}, {}, {}, {}
         train_minutes[name] = {}
         for suite in args.suites.split(","):
-            policy = load_policy(name, suite)
+            try:
+                policy = load_policy(name, suite)
+            except VlarmorError as exc:  # not trained yet: said in the result, not guessed
+                missing.setdefault(name, {})[suite] = str(exc)
+                print(f"{name} {suite}: no checkpoint ({exc})")
+                continue
             meta = json.loads((checkpoint_dir(name, suite) / "config.json").read_text())
             train_minutes[name][suite] = meta["training"]["minutes_this_run"]
             cfg = EvalConfig(name, suite, args.episodes_per_task, seeds,
@@ -63,7 +70,8 @@ def main() -> None:
             tasks[name][suite] = r["tasks"]
             print(f"{name} {suite}: FR {100 * r['fr_mean']:.1f} +- {100 * r['fr_std']:.1f} "
                   f"({r['episodes']} episodes, {minutes:.2f} min per 500)")
-        fr[name]["average"] = sum(fr[name].values()) / len(fr[name])
+        if fr[name]:
+            fr[name]["average"] = sum(fr[name].values()) / len(fr[name])
     record(
         "clean_fr",
         {
@@ -74,11 +82,13 @@ def main() -> None:
         },
         {
             "per_task_fr": tasks,
+            "without_checkpoints": missing,
             "episodes_per_task": args.episodes_per_task,
             "seeds": seeds,
             "camera_jitter": EvalConfig("x", "spatial").camera_jitter,
             "note": "eval minutes are per 500 episodes (one seed), from the evaluation's "
-                    "uninterrupted first run on this machine (NaN if it was interrupted)",
+                    "uninterrupted first run on this machine (NaN if it was interrupted); "
+                    "an average is over the suites that policy has checkpoints for",
         },
     )
 
