@@ -6,16 +6,12 @@ import datetime as dt
 import json
 import os
 import platform
-import subprocess
 import sys
 from pathlib import Path
 
+from vlarmor.runinfo import git_output
+
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def _git(*args: str) -> str:
-    root = Path(__file__).resolve().parent.parent
-    return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True).stdout.strip()
 
 
 def machine() -> dict:
@@ -46,12 +42,12 @@ def machine() -> dict:
 def record(name: str, metrics: dict, details: dict | None = None) -> Path:
     """Write ``benchmarks/results/NAME.json`` and return its path."""
     # uncommitted code would make the commit a lie; other result files do not count
-    dirty = bool(_git("status", "--porcelain", "--", "src", "benchmarks",
+    dirty = bool(git_output("status", "--porcelain", "--", "src", "benchmarks",
                       ":!benchmarks/results"))
     result = {
         "name": name,
         "command": "python " + " ".join([os.path.relpath(sys.argv[0]), *sys.argv[1:]]),
-        "commit": _git("rev-parse", "HEAD"),
+        "commit": git_output("rev-parse", "HEAD"),
         "dirty": dirty,
         "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine(),

@@ -10,7 +10,8 @@ from pathlib import Path
 import vlarmor
 
 
-def _git(*args: str) -> str | None:
+def git_output(*args: str) -> str | None:
+    """stdout of ``git ARGS`` in the repository, None where git fails or is missing."""
     root = Path(__file__).resolve().parents[2]
     try:
         out = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
@@ -21,7 +22,7 @@ def _git(*args: str) -> str | None:
 
 
 def git_commit() -> str | None:
-    return _git("rev-parse", "HEAD") or None
+    return git_output("rev-parse", "HEAD") or None
 
 
 def run_record() -> dict:
@@ -34,7 +35,7 @@ def run_record() -> dict:
     return {
         "commit": git_commit(),
         # uncommitted changes to tracked files: the commit alone does not reproduce the run
-        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "dirty": bool(git_output("status", "--porcelain", "--untracked-files=no")),
         "versions": versions,
         "machine": platform.platform(),
         "started": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
