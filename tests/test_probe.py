@@ -188,3 +188,16 @@ def test_patch_tokens_bad_input():
         patch_tokens({"agentview": torch.zeros(1, 64, 64)}, GRID, 0.0)
     with pytest.raises(VlarmorError, match=r"\(32, 32\)"):
         patch_tokens({"agentview": torch.zeros(1, 32, 32)}, GRID)
+
+
+def test_oft_head_is_linear_and_executed_actions_are_clamped():
+    # a saturating output (tanh) would starve rare +-1 labels of gradient: the release frame
+    policy = make_policy("oft")
+    obs, images, text, proprio, _ = batch(policy)
+    with torch.no_grad():
+        policy.model.head[-1].bias.fill_(5.0)
+    out = policy.probe(images, text, proprio)
+    assert out.actions.min() > 1.5
+    actions = policy.predict(obs, text)
+    q99 = np.asarray(policy.cfg.action_q99, np.float32)
+    np.testing.assert_allclose(actions, np.broadcast_to(q99, actions.shape), rtol=1e-6)

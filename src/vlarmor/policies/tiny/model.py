@@ -286,7 +286,9 @@ class TinyVLA(nn.Module):
             out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         elif cfg.kind == "oft":
-            out.actions = torch.tanh(self.head(x[:, q_slice]))
+            # linear, as OFT's head: a tanh saturates at the +-1 gripper labels and its
+            # vanishing gradient never lets a rare label (the one release frame) be learnt
+            out.actions = self.head(x[:, q_slice])
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         else:
             prefix_kv = [self._prefix_kv(i, h) for i, h in enumerate(prefix_h)]

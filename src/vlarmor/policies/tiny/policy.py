@@ -101,8 +101,8 @@ class TinyPolicy:
         images = self.images_from_obs(obs)
         proprio = torch.from_numpy(np.asarray(obs["joint_states"], np.float32))
         if self.cfg.kind != "ar":
-            return self.unnormalise_actions(self.probe(images, instructions, proprio).actions
-                                            ).numpy()
+            actions_n = self.probe(images, instructions, proprio).actions.clamp(-1, 1)
+            return self.unnormalise_actions(actions_n).numpy()
         ids, mask = self.tokenizer.encode(instructions)
         actions_n = self.model.decode_ar(images, ids, mask, self.normalise_proprio(proprio))
         return self.unnormalise_actions(actions_n)[:, None].numpy()
