@@ -83,7 +83,6 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 def cmd_attack(args: argparse.Namespace) -> None:
     from vlarmor.attacks.optimise import AttackConfig, attack
-    from vlarmor.demos import collect
 
     if len(_suites(args.suite)) != 1:
         raise VlarmorError(f"attack one suite at a time, got {args.suite!r}")
@@ -97,14 +96,36 @@ def cmd_attack(args: argparse.Namespace) -> None:
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                        tv_weight=args.tv, nps_weight=args.nps, seed=args.seed)
     if not cfg.data and cfg.placement == "digital":
-        # the expert's demonstrations of the suite, made once and kept beside the patch
-        cache = Path(args.out).with_suffix("").parent / (
-            f"demos_{args.suite}_{args.episodes_per_task}_seed{args.seed}.hdf5")
-        if not cache.is_file():
-            print(json.dumps(collect(args.suite, args.episodes_per_task, cache, noise=0.1,
-                                     seed=args.seed, camera_jitter=0.01)), file=sys.stderr)
-        cfg.data = [str(cache)]
+        cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
+                                 Path(args.out).with_suffix("").parent)]
     print(f"wrote {attack(cfg)}")
+
+
+def expert_demos(suite: str, episodes_per_task: int, seed: int, directory: Path) -> str:
+    """The expert's demonstrations of a suite, made once and kept in ``directory``."""
+    from vlarmor.demos import collect
+
+    cache = directory / f"demos_{suite}_{episodes_per_task}_seed{seed}.hdf5"
+    if not cache.is_file():
+        print(json.dumps(collect(suite, episodes_per_task, cache, noise=0.1, seed=seed,
+                                 camera_jitter=0.01)), file=sys.stderr)
+    return str(cache)
+
+
+def cmd_defend(args: argparse.Namespace) -> None:
+    from vlarmor.defenses.finetune import DefenseConfig, defend
+
+    if len(_suites(args.suite)) != 1:
+        raise VlarmorError(f"defend one suite at a time, got {args.suite!r}")
+    data = [d for arg in args.data or [] for d in arg.split(",") if d]
+    cfg = DefenseConfig(args.method, args.policy, data, args.out, suite=args.suite,
+                        only=args.only, without=args.without, steps=args.steps,
+                        batch_size=args.batch_size, lr=args.lr, area=args.area,
+                        seed=args.seed)
+    if not cfg.data:
+        cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
+                                 Path(args.out).parent)]
+    print(f"wrote {defend(cfg)}")
 
 
 def _seeds(arg: str) -> list[int]:
@@ -441,6 +462,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="patch path: writes .safetensors, .png, .json")
     p.set_defaults(func=cmd_attack)
+
+    p = sub.add_parser("defend", help="fine-tune a policy's visual encoder against patches "
+                                      "(SARF or AF; resumes from --out)")
+    p.add_argument("--method", required=True, help="sarf or af")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--suite", required=True, help="spatial, object, goal or long")
+    p.add_argument("--only", help="SARF ablation: pcad or geo alone")
+    p.add_argument("--without", help="SARF ablation: leave out feat, pcad or geo")
+    p.add_argument("--data", action="append",
+                   help="demonstration HDF5 file(s) (default: the expert's, made once)")
+    p.add_argument("--episodes-per-task", type=int, default=5,
+                   help="expert episodes per task when --data is not given")
+    p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="directory of the defended checkpoint")
+    p.set_defaults(func=cmd_defend)
 
     p = sub.add_parser("export-patch", help="a patch at its physical size, with a scale bar")
     p.add_argument("patch", help="patch .png or .safetensors")

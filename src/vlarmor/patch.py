@@ -51,6 +51,12 @@ class TorchPlacement:
         return cls(torch.cat([p.mask for p in placements]), torch.cat([p.uv for p in placements]),
                    torch.cat([p.shade for p in placements]), origin, first.image_size)
 
+    def rows(self, start: int, stop: int) -> TorchPlacement:
+        """The placements of samples start .. stop - 1."""
+        origin = None if self.origin is None else self.origin[start:stop]
+        return TorchPlacement(self.mask[start:stop], self.uv[start:stop],
+                              self.shade[start:stop], origin, self.image_size)
+
     def window_index(self) -> torch.Tensor:
         """Flat pixel index of every window pixel in its image, [B, h * w]."""
         h, w = self.mask.shape[1:]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -19,12 +18,12 @@ import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
 from vlarmor.runinfo import run_record
+from vlarmor.runstate import load_state, save_state
 
 OBS_KEY = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
@@ -171,33 +170,13 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
                 gen: torch.Generator) -> None:
-    tensors = {f"model.{k}": v.detach().clone() for k, v in model.state_dict().items()}
-    state = opt.state_dict()
-    for i, s in state["state"].items():
-        for k, v in s.items():
-            tensors[f"opt.{i}.{k}"] = v.detach().clone().reshape(v.shape)
-    tensors["rng"] = gen.get_state()
-    meta = {"step": str(step), "param_groups": json.dumps(state["param_groups"])}
-    tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    save_state(path, model.state_dict(), {"opt": opt}, gen, {"step": step})
 
 
 def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
                 gen: torch.Generator) -> int:
-    from safetensors import safe_open
-
-    tensors = load_file(str(path))
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata()
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    state: dict = {"state": {}, "param_groups": json.loads(meta["param_groups"])}
-    for key, v in tensors.items():
-        if key.startswith("opt."):
-            _, i, name = key.split(".", 2)
-            state["state"].setdefault(int(i), {})[name] = v
-    opt.load_state_dict(state)
-    gen.set_state(tensors["rng"])
+    tensors, meta = load_state(path, {"opt": opt}, gen)
+    model.load_state_dict(tensors)
     return int(meta["step"])
 
 

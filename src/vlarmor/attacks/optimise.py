@@ -165,7 +165,7 @@ class Frames:
         }
 
 
-def _patched(images: dict, delta: torch.Tensor, placements: dict) -> dict:
+def patched_images(images: dict, delta: torch.Tensor, placements: dict) -> dict:
     """Eq. 1 in every camera with a placement (a digital patch: the primary camera only)."""
     out = dict(images)
     for cam, p in placements.items():
@@ -173,13 +173,13 @@ def _patched(images: dict, delta: torch.Tensor, placements: dict) -> dict:
     return out
 
 
-def _probe_pair(policy, batch: dict, delta: torch.Tensor, placements: dict, need_clean: bool):
+def probe_pair(policy, batch: dict, delta: torch.Tensor, placements: dict, need_clean: bool):
     clean = None
     if need_clean:
         with torch.no_grad():
             clean = policy.probe(batch["images"], batch["instructions"], batch["proprio"],
                                  batch["actions"], noise=batch.get("noise"))
-    adv = policy.probe(_patched(batch["images"], delta, placements), batch["instructions"],
+    adv = policy.probe(patched_images(batch["images"], delta, placements), batch["instructions"],
                        batch["proprio"], batch["actions"], noise=batch.get("noise"))
     return clean, adv
 
@@ -226,7 +226,7 @@ class Attack:
         return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
 
     def terms(self, batch: dict, delta: torch.Tensor, placements: dict) -> dict[str, torch.Tensor]:
-        clean, adv = _probe_pair(self.policy, batch, delta, placements,
+        clean, adv = probe_pair(self.policy, batch, delta, placements,
                                  bool(NEEDS_CLEAN & self.weights.keys()))
         k_patch = patch_tokens({c: p.full_mask() for c, p in placements.items()}, adv.vis_grid,
                                self.cfg.coverage)

@@ -1,0 +1,271 @@
+"""The one teacher-student loop both defenses run, over frames from demonstrations.
+
+The teacher is the frozen clean policy on the clean frame; the student is the same policy, of
+which only the visual encoder trains, on the patched frame. Every step alternates the two
+sides of the game: first each adversarial patch of a small pool in turn takes one step of the
+method's attack against the current student (SARF: AGSD with Adam; AF: EDPA's signed steps,
+as EDPA's adversarial fine-tuning does), then the encoder takes one step on a batch whose
+first half carries that adversarial patch and whose second half a fresh uniform-noise patch,
+each under its own EOT draw. SARF and AF with the same seed see the same frames in the same
+order and the same number of them.
+
+``<out>/defend_state.safetensors`` holds the encoder, both optimisers, the patch pool, the
+step and the random state: the same command after a kill continues where it stopped. The
+defended policy is written as a checkpoint that loads like any other (``tiny-ar:<out>``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from vlarmor.attacks.optimise import (
+    METHODS,
+    NEEDS_CLEAN,
+    SIGNED,
+    Frames,
+    objective_terms,
+    patched_images,
+    probe_pair,
+)
+from vlarmor.defenses.objectives import (
+    SARF_WEIGHTS,
+    af_loss,
+    feature_anchor_loss,
+    geometric_loss,
+    language_mask,
+    pcad_loss,
+)
+from vlarmor.errors import VlarmorError
+from vlarmor.patch import EOTConfig, sample_placements, side_for_area
+from vlarmor.probe import patch_tokens
+from vlarmor.runinfo import run_record
+from vlarmor.runstate import load_state, save_state
+
+DEFENSES = {"sarf": "agsd", "af": "edpa"}  # each defense and the attack it trains against
+
+
+@dataclass
+class DefenseConfig:
+    method: str
+    policy: str
+    data: list[str]
+    out: str
+    suite: str | None = None
+    only: str | None = None  # SARF ablation: this term alone (pcad or geo)
+    without: str | None = None  # SARF ablation: every term but this one (feat, pcad or geo)
+    steps: int = 400
+    batch_size: int = 16  # half with an adversarial patch, half with a random one
+    lr: float = 1e-4
+    area: float = 0.05
+    pool: int = 4  # adversarial patches, each re-optimised against the student in turn
+    attack_lr: float = 0.02  # Adam, for AGSD; EDPA takes signed steps of 2/255
+    signed_step: float = 2 / 255
+    tau_attn: float = 1.0
+    tau_nce: float = 0.1
+    coverage: float = 0.5
+    checkpoint_every: int = 50
+    val_fraction: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in DEFENSES:
+            raise VlarmorError(f"unknown defense {self.method!r}; known: {', '.join(DEFENSES)}")
+        if self.only and self.without:
+            raise VlarmorError("give --only or --without, not both")
+        if self.method == "af" and (self.only or self.without):
+            raise VlarmorError("--only and --without are SARF ablations")
+        if self.only not in (None, "pcad", "geo"):
+            raise VlarmorError(f"--only takes pcad or geo, got {self.only!r}")
+        if self.without not in (None, *SARF_WEIGHTS):
+            raise VlarmorError(f"--without takes feat, pcad or geo, got {self.without!r}")
+        if self.batch_size < 2 or self.steps < 1 or self.pool < 1:
+            raise VlarmorError("a defense needs batch size >= 2, steps >= 1 and a pool >= 1")
+
+    @property
+    def weights(self) -> dict[str, float]:
+        if self.method == "af":
+            return {"af": 1.0}
+        if self.only:
+            return {self.only: SARF_WEIGHTS[self.only]}
+        return {k: w for k, w in SARF_WEIGHTS.items() if k != self.without}
+
+
+def defense_terms(names, teacher, student_adv, student_clean=None, tau_attn: float = 1.0
+                  ) -> dict[str, torch.Tensor]:
+    """The named defense objectives of one batch: ``teacher`` on the clean frames,
+    ``student_adv`` on the patched ones, ``student_clean`` (AF only) on the clean ones."""
+    terms = {}
+    for name in names:
+        if name == "feat":
+            terms[name] = feature_anchor_loss(student_adv.patch_features,
+                                              teacher.patch_features)
+        elif name == "pcad":
+            terms[name] = pcad_loss(teacher.act_attn_logits, student_adv.act_attn_logits,
+                                    tau_attn)
+        elif name == "geo":
+            m = language_mask(teacher.txt_attn, teacher.txt_mask)
+            terms[name] = geometric_loss(student_adv.patch_features, teacher.patch_features, m)
+        elif name == "af":
+            terms[name] = af_loss(student_clean.patch_features, student_adv.patch_features,
+                                  teacher.patch_features)
+    return terms
+
+
+class Defense:
+    def __init__(self, cfg: DefenseConfig, teacher, student, frames: Frames) -> None:
+        self.cfg, self.teacher, self.student, self.frames = cfg, teacher, student, frames
+        self.attack = DEFENSES[cfg.method]
+        self.attack_weights = METHODS[self.attack]
+        self.size = student.image_size
+        self.side = max(2, round(side_for_area(cfg.area, self.size)))
+        self.eot = EOTConfig()
+        self.out = Path(cfg.out)
+        self.state_path = self.out / "defend_state.safetensors"
+        for p in teacher.model.parameters():
+            p.requires_grad_(False)
+        for p in student.model.parameters():
+            p.requires_grad_(False)
+        self.encoder = student.visual_encoder
+        for p in self.encoder.parameters():
+            p.requires_grad_(True)
+        teacher.model.eval()
+        student.model.eval()  # no dropout or batch statistics in the encoder to switch
+        encoder_ids = {id(p) for p in self.encoder.parameters()}
+        self.frozen = [p for p in student.model.parameters() if id(p) not in encoder_ids]
+
+    # ------------------------------------------------------------------ the two steps
+    def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
+        cfg = self.student.cfg
+        if cfg.kind != "flow":
+            return None
+        return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
+
+    def attack_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator,
+                    patch_opt: torch.optim.Optimizer, scale: dict[str, float]) -> float:
+        """One step of the method's attack on ``delta`` against the current student."""
+        placements = {"agentview": sample_placements(len(batch["instructions"]), self.size,
+                                                     self.cfg.area, gen, self.eot)}
+        clean, adv = probe_pair(self.student, batch, delta, placements,
+                                 bool(NEEDS_CLEAN & self.attack_weights.keys()))
+        k_patch = patch_tokens({c: p.full_mask() for c, p in placements.items()},
+                               adv.vis_grid, self.cfg.coverage)
+        gt_n = self.student.normalise_actions(batch["actions"])
+        terms = objective_terms(self.attack_weights, clean, adv, gt_n, k_patch,
+                                self.cfg.tau_nce)
+        if self.attack in SIGNED:  # each term over the running mean of its magnitude
+            for n, t in terms.items():
+                v = abs(float(t.detach())) + 1e-8
+                scale[n] = v if n not in scale else 0.9 * scale[n] + 0.1 * v
+        total = sum(w * terms[n] / scale.get(n, 1.0) for n, w in self.attack_weights.items())
+        # the gradient of the patch alone: the encoder's gradients belong to the defense step
+        (grad,) = torch.autograd.grad(total, delta)
+        with torch.no_grad():
+            if self.attack in SIGNED:
+                delta -= self.cfg.signed_step * grad.sign()
+            else:
+                delta.grad = grad
+                patch_opt.step()
+                delta.grad = None
+            delta.clamp_(0, 1)
+        return float(total.detach())
+
+    def defense_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator
+                     ) -> dict[str, torch.Tensor]:
+        n = len(batch["instructions"])
+        half = n // 2
+        random_patch = torch.rand(3, self.side, self.side, generator=gen)
+        placements = sample_placements(n, self.size, self.cfg.area, gen, self.eot)
+        images = dict(batch["images"])
+        cam = "agentview"
+        adv_part = patched_images({cam: images[cam][:half]}, delta.detach(),
+                            {cam: placements.rows(0, half)})[cam]
+        rnd_part = patched_images({cam: images[cam][half:]}, random_patch,
+                            {cam: placements.rows(half, n)})[cam]
+        patched = {**images, cam: torch.cat([adv_part, rnd_part])}
+        args = (batch["instructions"], batch["proprio"], batch["actions"])
+        noise = batch.get("noise")
+        with torch.no_grad():
+            teacher = self.teacher.probe(images, *args, noise=noise)
+        student_adv = self.student.probe(patched, *args, noise=noise)
+        student_clean = (self.student.probe(images, *args, noise=noise)
+                         if self.cfg.method == "af" else None)
+        return defense_terms(self.cfg.weights, teacher, student_adv, student_clean,
+                             self.cfg.tau_attn)
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> Path:
+        cfg = self.cfg
+        gen = torch.Generator().manual_seed(cfg.seed)
+        pool = [torch.rand(3, self.side, self.side, generator=gen).requires_grad_(True)
+                for _ in range(cfg.pool)]
+        patch_opt = torch.optim.Adam(pool, lr=cfg.attack_lr)
+        opt = torch.optim.AdamW(self.encoder.parameters(), lr=cfg.lr, weight_decay=0.0)
+        state: dict = {"step": 0, "curve": [], "scale": {}}
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.state_path.is_file():
+            tensors, state = load_state(self.state_path, {"encoder": opt, "patches": patch_opt},
+                                        gen)
+            self.encoder.load_state_dict({k[8:]: v for k, v in tensors.items()
+                                          if k.startswith("encoder.")})
+            with torch.no_grad():
+                for i, d in enumerate(pool):
+                    d.copy_(tensors[f"pool.{i}"])
+            print(f"[defend] resuming from step {state['step']}", file=sys.stderr)
+        record = {"defense_config": asdict(cfg), "weights": cfg.weights, "attack": self.attack,
+                  "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
+                  "run": run_record()}
+        (self.out / "defend_config.json").write_text(json.dumps(record, indent=2) + "\n")
+        t0, first = time.time(), state["step"]
+        while state["step"] < cfg.steps:
+            idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
+                                                  generator=gen)]
+            batch = self.frames.batch(idx, self.student)
+            batch["noise"] = self._noise(len(idx), gen)
+            delta = pool[state["step"] % cfg.pool]
+            attack_loss = self.attack_step(delta, batch, gen, patch_opt, state["scale"])
+            terms = self.defense_step(delta, batch, gen)
+            total = sum(w * terms[k] for k, w in cfg.weights.items())
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            if any(p.grad is not None for p in self.frozen):
+                raise RuntimeError("a parameter outside the visual encoder received a gradient")
+            opt.step()
+            state["step"] += 1
+            state["curve"].append([state["step"], float(total.detach()), attack_loss,
+                                   {k: float(v.detach()) for k, v in terms.items()}])
+            if state["step"] % cfg.checkpoint_every == 0 or state["step"] == cfg.steps:
+                tensors = {f"encoder.{k}": v for k, v in self.encoder.state_dict().items()}
+                tensors.update({f"pool.{i}": d for i, d in enumerate(pool)})
+                save_state(self.state_path, tensors, {"encoder": opt, "patches": patch_opt},
+                           gen, state)
+            if state["step"] % 10 == 0 or state["step"] == cfg.steps:
+                rate = (state["step"] - first) / (time.time() - t0)
+                eta = (cfg.steps - state["step"]) / max(rate, 1e-9) / 60
+                parts = ", ".join(f"{k} {float(v.detach()):.4f}" for k, v in terms.items())
+                print(f"[defend] {cfg.method} step {state['step']}/{cfg.steps} loss "
+                      f"{float(total.detach()):.4f} ({parts}; {self.attack} {attack_loss:.4f}) "
+                      f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
+        return self._write(pool, state, record, (time.time() - t0) / 60)
+
+    def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float
+               ) -> Path:
+        from vlarmor.policies.tiny import save_checkpoint
+
+        save_checkpoint(self.student.model, self.out, {"defense": {
+            **record, "steps": state["step"], "minutes_this_run": round(minutes, 2),
+            "loss_curve": state["curve"]}})
+        return self.out
+
+
+def defend(cfg: DefenseConfig) -> Path:
+    from vlarmor.policies import load_policy
+
+    teacher = load_policy(cfg.policy, cfg.suite)
+    student = load_policy(cfg.policy, cfg.suite)
+    return Defense(cfg, teacher, student, Frames(cfg.data, student, cfg.val_fraction)).run()
