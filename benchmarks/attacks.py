@@ -84,19 +84,20 @@ def eot_speed(repeats: int) -> tuple[float, dict]:
                      "per_sample_loop": round(1e3 * statistics.median(looped), 3)}
 
 
-def craft(method: str, suite: str, area: float = AREA, physical: bool = False) -> Path:
-    """The patch of ``method`` against tiny-ar on ``suite`` (made once, then reused)."""
+def craft(method: str, suite: str, area: float = AREA, physical: bool = False,
+          policy: str = "tiny-ar", folder: Path = ROOT / "patches") -> Path:
+    """The patch of ``method`` against ``policy`` on ``suite`` (made once, then reused)."""
     name = f"{method}-physical" if physical else (
         method if area == AREA else f"{method}-area{area:g}")
-    out = ROOT / "patches" / suite / name
+    out = folder / suite / name
     path = out.with_suffix(".safetensors")
     if path.is_file() and not out.with_name(out.name + ".state.safetensors").is_file():
         return path
-    demos = ROOT / "patches" / suite / "demos.hdf5"
+    demos = ROOT / "patches" / suite / "demos.hdf5"  # the same frames for every policy
     if not demos.is_file():
         demos.parent.mkdir(parents=True, exist_ok=True)
         collect(suite, 5, demos, noise=0.1, camera_jitter=0.01)
-    cfg = AttackConfig(method, "tiny-ar", [] if physical else [str(demos)], str(out),
+    cfg = AttackConfig(method, policy, [] if physical else [str(demos)], str(out),
                        suite=suite, placement="physical" if physical else "digital",
                        side_cm=SIDE_CM, area=area)
     t0 = time.perf_counter()
@@ -112,7 +113,7 @@ def texture_of(path: Path) -> np.ndarray:
 
 
 def fr_of(policy_name: str, suite: str, condition: str, patch: Path | None, episodes: int,
-          seeds: list[int]) -> dict:
+          seeds: list[int], folder: Path = ROOT / "evaluate") -> dict:
     texture = None if patch is None else texture_of(patch)
     physical = condition.endswith("-physical")
     policy = load_policy(policy_name, suite)
@@ -120,15 +121,17 @@ def fr_of(policy_name: str, suite: str, condition: str, patch: Path | None, epis
                      patch_sha256="" if texture is None else texture_digest(texture),
                      placement="physical" if physical else "digital",
                      side_cm=SIDE_CM if physical else 0.0, weights_sha256=weights_digest(policy))
-    run = ROOT / "evaluate" / f"{policy_name}_{suite}_{condition}_{cfg.key()}"
+    safe = policy_name.replace(":", "_").replace("/", "_")
+    run = folder / f"{safe}_{suite}_{condition}_{cfg.key()}"
     return evaluate(cfg, policy, run, patch=texture)
 
 
-def attention_ratio(suite: str, patch: Path) -> tuple[float, dict]:
+def attention_ratio(suite: str, patch: Path, policy_name: str = "tiny-ar",
+                    folder: Path = ROOT / "heatmaps") -> tuple[float, dict]:
     """Mean attention mass on K_patch, patched over clean rollouts, one episode per task."""
-    policy = load_policy("tiny-ar", suite)
+    policy = load_policy(policy_name, suite)
     digital = DigitalPatch(texture_of(patch), policy.image_size)
-    folder = ROOT / "heatmaps" / suite
+    folder = folder / suite
     folder.mkdir(parents=True, exist_ok=True)
     patched, clean, per_task = [], [], {}
     for task in suite_tasks(suite):

@@ -1,0 +1,172 @@
+"""Defenses: the paper's Table II (Original / AF / SARF x Clean, Random, UADA, UPA, EDPA, AGSD)
+and Table IV (the SARF ablations) for tiny-ar, with adaptive attacks.
+
+For every suite, AF, SARF and the ablations are made by ``vlarmor defend`` (its defaults)
+from the expert's demonstrations the attacks benchmark uses (5 per task). Under every attack
+condition a defended policy is evaluated against a patch re-optimised against it (adaptive:
+the same objective, EOT and number of steps as against the original); the AGSD patch crafted
+against the original is evaluated beside it (``agsd-transfer``). The original's patches are
+those of ``benchmarks/attacks.py``.
+
+- ``fr`` / ``fr_std``: {defense: {condition: {suite: mean, "average": mean}}}, defense in
+  original, af, sarf, sarf-only-pcad, sarf-only-geo, sarf-without-feat, sarf-without-pcad,
+  sarf-without-geo.
+- ``latency_ratio``: a defended policy's inference time over the original's (same batch).
+- ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step.
+- ``attn_mass_ratio_sarf``: {suite: ratio}, the action queries' attention mass on K_patch
+  under the adaptive AGSD patch over that on the same tokens without it, for SARF (the
+  original's is ``attn_mass_ratio`` in attacks.json).
+
+Everything lives in ``runs/benchmarks/defenses/`` and resumes.
+
+    python benchmarks/defenses.py [--suites object] [--episodes-per-task 50] [--seeds 0,1,2]
+                                  [--defenses original,af,sarf] [--conditions clean,agsd]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _record import record
+from attacks import AREA, METHODS, attention_ratio, craft, fr_of
+from attacks import ROOT as ATTACKS
+
+from vlarmor.defenses.finetune import DefenseConfig, defend
+from vlarmor.demos import collect
+from vlarmor.envs.tabletop import SUITES, TabletopVecEnv
+from vlarmor.policies import load_policy
+
+ROOT = Path("runs/benchmarks/defenses")
+DEFENSES = {  # name: (method, --only, --without)
+    "af": ("af", None, None),
+    "sarf": ("sarf", None, None),
+    "sarf-only-pcad": ("sarf", "pcad", None),
+    "sarf-only-geo": ("sarf", "geo", None),
+    "sarf-without-feat": ("sarf", None, "feat"),
+    "sarf-without-pcad": ("sarf", None, "pcad"),
+    "sarf-without-geo": ("sarf", None, "geo"),
+}
+CONDITIONS = ("clean", "random", "uada", "upa", "edpa", "agsd", "agsd-transfer")
+
+
+def defended(name: str, suite: str) -> Path:
+    """The checkpoint of defense ``name`` on ``suite`` (made once, then reused)."""
+    out = ROOT / "checkpoints" / suite / name
+    if (out / "model.safetensors").is_file() and not (out / "defend_state.safetensors").is_file():
+        return out
+    demos = ATTACKS / "patches" / suite / "demos.hdf5"
+    if not demos.is_file():
+        demos.parent.mkdir(parents=True, exist_ok=True)
+        collect(suite, 5, demos, noise=0.1, camera_jitter=0.01)
+    method, only, without = DEFENSES[name]
+    defend(DefenseConfig(method, "tiny-ar", [str(demos)], str(out), suite=suite, only=only,
+                         without=without))
+    (out / "defend_state.safetensors").unlink()  # done: a later run reuses the checkpoint
+    return out
+
+
+def step_seconds(path: Path) -> float:
+    meta = json.loads((path / "config.json").read_text())["defense"]
+    return 60 * meta["minutes_this_run"] / max(1, meta["steps"])
+
+
+def latency(policy_name: str, suite: str, repeats: int = 7) -> float:
+    """Median seconds of one batched act() over 50 environments' observations."""
+    policy = load_policy(policy_name, suite)
+    env = TabletopVecEnv(suite, num_envs=50, image_size=policy.image_size)
+    obs, _ = env.reset(seed=0)
+    times = []
+    for _ in range(repeats + 1):
+        policy.reset()
+        t0 = time.perf_counter()
+        policy.act(obs, env.instructions)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[1:])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--suites", default=",".join(SUITES))
+    parser.add_argument("--episodes-per-task", type=int, default=50)
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--defenses", default=",".join(["original", *DEFENSES]))
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    args = parser.parse_args()
+    suites = args.suites.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    names = args.defenses.split(",")
+    conditions = args.conditions.split(",")
+    unknown = [c for c in conditions if c not in CONDITIONS] + [
+        n for n in names if n != "original" and n not in DEFENSES]
+    if unknown:
+        raise SystemExit(f"unknown defenses or conditions: {', '.join(unknown)}")
+
+    fr: dict = {n: {c: {} for c in conditions} for n in names}
+    fr_std: dict = {n: {c: {} for c in conditions} for n in names}
+    per_task: dict = {n: {c: {} for c in conditions} for n in names}
+    policies: dict[str, dict[str, str]] = {n: {} for n in names}
+    ratio, mass, step_s = {}, {}, {}
+    for suite in suites:
+        for name in names:
+            policies[name][suite] = (
+                "tiny-ar" if name == "original" else f"tiny-ar:{defended(name, suite)}")
+            if name != "original":
+                step_s.setdefault(name, []).append(
+                    step_seconds(ROOT / "checkpoints" / suite / name))
+        for name in names:
+            policy = policies[name][suite]
+            for condition in conditions:
+                if condition == "clean":
+                    patch = None
+                elif condition == "agsd-transfer" or name == "original":
+                    method = "agsd" if condition == "agsd-transfer" else condition
+                    patch = craft(method, suite)  # against the original
+                else:  # adaptive: re-optimised against this defended policy
+                    patch = craft(condition, suite, policy=policy,
+                                  folder=ROOT / "patches" / name)
+                r = fr_of(policy, suite, condition, patch, args.episodes_per_task, seeds,
+                          folder=ROOT / "evaluate")
+                fr[name][condition][suite] = r["fr_mean"]
+                fr_std[name][condition][suite] = r["fr_std"]
+                per_task[name][condition][suite] = r["tasks"]
+                print(f"{name} {condition} {suite}: FR {100 * r['fr_mean']:.1f} "
+                      f"+- {100 * r['fr_std']:.1f}", flush=True)
+        if "sarf" in names and "agsd" in conditions:
+            patch = craft("agsd", suite, policy=policies["sarf"][suite],
+                          folder=ROOT / "patches" / "sarf")
+            ratio[suite], mass[suite] = attention_ratio(
+                suite, patch, policies["sarf"][suite], folder=ROOT / "heatmaps")
+    for name in names:
+        for condition in conditions:
+            fr[name][condition]["average"] = float(np.mean(
+                [fr[name][condition][s] for s in suites]))
+
+    metrics: dict = {"fr": fr, "fr_std": fr_std}
+    if "sarf" in names:
+        original = latency("tiny-ar", suites[0])
+        metrics["latency_ratio"] = round(latency(policies["sarf"][suites[0]], suites[0])
+                                         / original, 3)
+    if "sarf" in step_s and "af" in step_s:
+        metrics["sarf_step_vs_af"] = round(np.mean(step_s["sarf"]) / np.mean(step_s["af"]), 3)
+    if ratio:
+        metrics["attn_mass_ratio_sarf"] = ratio
+    record("defenses", metrics, {
+        "per_task_fr": per_task,
+        "attn_on_patch_tokens_per_step_sarf": mass,
+        "defense_step_seconds": {k: float(np.mean(v)) for k, v in step_s.items()},
+        "episodes_per_task": args.episodes_per_task, "seeds": seeds, "suites": suites,
+        "defenses": names, "conditions": conditions,
+        "patch": {"area": AREA, "methods": list(METHODS), "adaptive": "re-optimised against "
+                  "each defended policy with the attack's defaults (300 steps, batch 16)"},
+        "threads": torch.get_num_threads(),
+    })
+
+
+if __name__ == "__main__":
+    main()
