@@ -144,3 +144,12 @@ def test_defend_bad_input_exits_2(tmp_path, capsys):
     assert main(["defend", "--method", "magic", "--policy", "tiny-ar", "--suite", "goal",
                  "--out", str(tmp_path / "d")]) == 2
     assert "unknown defense 'magic'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["oft", "flow"])
+@pytest.mark.parametrize("method", ["sarf", "af"])
+def test_both_defenses_run_on_the_other_architectures(kind, method, demos, tmp_path):
+    cfg = DefenseConfig(method, f"tiny-{kind}", [demos], str(tmp_path / "d"), suite="object",
+                        steps=1, batch_size=4, pool=1)
+    out = defend(cfg)
+    assert load_policy(f"tiny-{kind}:{out}").cfg.kind == kind

@@ -310,7 +310,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
                           out / "expert_episodes.png")
     print(f"  expert rollouts, frames over time: {sheet}")
     clean = _demo_policy_fr(out, args.policy_episodes)
-    _demo_attack(out, args.policy_episodes, clean)
+    demos, agsd, original = _demo_attack(out, args.policy_episodes, clean)
+    _demo_defense(out, args.policy_episodes, demos, agsd, original)
     lines = ["| suite | episodes | expert success | mean steps |", "|---|---|---|---|"]
     for suite, s in summary.items():
         lines.append(f"| {suite} | {s['episodes']} | {s['expert_success']:.1%} | "
@@ -348,18 +349,21 @@ def _demo_policy_fr(out: Path, episodes: int) -> None:
 
 
 ATTACK_DEMO_SUITE = "goal"
+DEMO_ATTACK_STEPS = 60
+DEMO_SARF = Path(__file__).resolve().parent / "checkpoints" / "defended" / "tiny-ar-sarf"
 
 
-def _demo_attack(out: Path, episodes: int, clean: dict) -> None:
+def _demo_attack(out: Path, episodes: int, clean: dict) -> tuple[Path, Path, list[dict]]:
     """A short AGSD attack on the shipped tiny-ar, then FR clean vs random vs AGSD and the
-    attention heatmaps of one episode."""
+    attention heatmaps of one episode. Returns the demonstrations, the AGSD patch and the
+    results."""
     from vlarmor.attacks.optimise import AttackConfig, attack
     from vlarmor.demos import collect
     from vlarmor.evaluate import EvalConfig, evaluate
     from vlarmor.evaluate.rollout import texture_digest
     from vlarmor.policies import load_policy
 
-    suite, steps = ATTACK_DEMO_SUITE, 60
+    suite, steps = ATTACK_DEMO_SUITE, DEMO_ATTACK_STEPS
     print(f"  crafting an AGSD patch (5% of the image, {steps} steps) against tiny-ar on "
           f"{suite}, then FR clean / random / AGSD ({episodes} initial states per task):")
     demos = out / "attack" / f"demos_{suite}.hdf5"
@@ -379,6 +383,46 @@ def _demo_attack(out: Path, episodes: int, clean: dict) -> None:
                                 patch=texture))
     print(fr_table(results))
     _heatmaps(policy, cfg, texture, out / "attack", tasks=2)  # cfg, texture: the AGSD patch's
+    return demos, agsd, results
+
+
+def _demo_defense(out: Path, episodes: int, demos: Path, agsd: Path, original: list[dict]
+                  ) -> None:
+    """SARF on the demo suite (the shipped checkpoint, else a short `vlarmor defend`), then
+    its FR clean, under the AGSD patch crafted against the original (transferred) and under
+    an AGSD patch re-optimised against SARF (adaptive), beside the original's."""
+    from vlarmor.attacks.optimise import AttackConfig, attack
+    from vlarmor.defenses.finetune import DefenseConfig, defend
+    from vlarmor.evaluate import EvalConfig, evaluate
+    from vlarmor.evaluate.rollout import texture_digest
+    from vlarmor.policies import load_policy
+
+    suite = ATTACK_DEMO_SUITE
+    shipped = DEMO_SARF / suite
+    if (shipped / "model.safetensors").is_file():
+        meta = json.loads((shipped / "config.json").read_text())["defense"]
+        print(f"  SARF: the shipped checkpoint {shipped} (made by `vlarmor defend`, "
+              f"{meta['steps']} steps, {meta['minutes_this_run']:.1f} min)")
+        sarf = shipped
+    else:
+        print(f"  SARF: no shipped checkpoint for {suite}; running `vlarmor defend` now "
+              "(100 steps)")
+        sarf = defend(DefenseConfig("sarf", "tiny-ar", [str(demos)], str(out / "sarf"),
+                                    suite=suite, steps=100))
+    spec = f"tiny-ar:{sarf}"
+    print(f"  crafting an adaptive AGSD patch against SARF ({DEMO_ATTACK_STEPS} steps, as "
+          "against the original):")
+    adaptive = attack(AttackConfig("agsd", spec, [str(demos)], str(out / "attack" / "agsd_sarf"),
+                                   suite=suite, steps=DEMO_ATTACK_STEPS, val_every=20))
+    policy = load_policy(spec, suite)
+    results = [dict(r, policy="tiny-ar") for r in original]
+    for condition, patch in (("clean", None), ("agsd-transfer", agsd), ("agsd", adaptive)):
+        texture = None if patch is None else load_patch_image(str(patch))
+        cfg = EvalConfig(spec, suite, episodes, [0], condition=condition,
+                         patch_sha256="" if texture is None else texture_digest(texture))
+        r = evaluate(cfg, policy, out / "evaluate" / f"{suite}_sarf_{condition}", patch=texture)
+        results.append(dict(r, policy="tiny-ar + SARF"))
+    print(fr_table(results))
 
 
 def build_parser() -> argparse.ArgumentParser:
