@@ -1,5 +1,7 @@
 """The Probe contract, for every tiny policy, and K_patch."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -190,14 +192,23 @@ def test_patch_tokens_bad_input():
         patch_tokens({"agentview": torch.zeros(1, 32, 32)}, GRID)
 
 
-def test_oft_head_is_linear_and_executed_actions_are_clamped():
-    # a saturating output (tanh) would starve rare +-1 labels of gradient: the release frame
+def test_oft_reaches_its_labels_with_gradient_left_and_executes_within_range():
+    # a saturated output at the +-1 labels would starve a rare opposite label (the release
+    # frame) of gradient: at an output of exactly 1 the slope must still be sizeable
+    from vlarmor.policies.tiny.model import OFT_RANGE
+
     policy = make_policy("oft")
     obs, images, text, proprio, _ = batch(policy)
+    last = policy.model.head[-1]
     with torch.no_grad():
-        policy.model.head[-1].bias.fill_(5.0)
+        last.weight.zero_()
+        last.bias.fill_(math.atanh(1 / OFT_RANGE))
     out = policy.probe(images, text, proprio)
-    assert out.actions.min() > 1.5
-    actions = policy.predict(obs, text)
+    torch.testing.assert_close(out.actions, torch.ones_like(out.actions))
+    (slope,) = torch.autograd.grad(out.actions[0, 0, 3], last.bias)
+    assert slope[3] > 0.03
+    with torch.no_grad():
+        last.bias.fill_(5.0)
+    actions = policy.predict(obs, text)  # beyond +1 in normalised units: executed at q99
     q99 = np.asarray(policy.cfg.action_q99, np.float32)
     np.testing.assert_allclose(actions, np.broadcast_to(q99, actions.shape), rtol=1e-6)

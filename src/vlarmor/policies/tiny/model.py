@@ -27,6 +27,7 @@ from torch import nn
 from vlarmor.policies.tiny.config import TinyConfig
 from vlarmor.probe import ProbeOutput, VisGrid
 
+OFT_RANGE = 1.02  # tiny-oft's outputs span +-OFT_RANGE; +-1 is reached at tanh = 0.98
 NEG = -1e9
 
 
@@ -308,9 +309,11 @@ class TinyVLA(nn.Module):
             out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         elif cfg.kind == "oft":
-            # linear, as OFT's head: a tanh saturates at the +-1 gripper labels and its
-            # vanishing gradient never lets a rare label (the one release frame) be learnt
-            out.actions = self.head(x[:, q_slice])
+            # a tanh stretched a little past +-1: the many +-1 labels (the gripper, clipped
+            # moves) sit where it still has gradient, so a rare opposite label (the one
+            # release frame of a demonstration) can be learnt. A plain tanh saturates
+            # there; a linear head fits the moves half as well (measured, see issue 3)
+            out.actions = OFT_RANGE * torch.tanh(self.head(x[:, q_slice]))
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         else:
             prefix_kv = [self._prefix_kv(i, h) for i, h in enumerate(prefix_h)]
