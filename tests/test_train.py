@@ -1,6 +1,5 @@
 """Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
 
-import numpy as np
 import pytest
 import torch
 
@@ -51,25 +50,3 @@ def test_bad_training_input(tmp_path):
         train(TrainConfig("tiny-ar", [str(tmp_path / "none.hdf5")], str(tmp_path / "o")))
     with pytest.raises(VlarmorError, match="unknown policy 'tiny-big'"):
         train(TrainConfig("tiny-big", [], str(tmp_path / "o")))
-
-
-def test_relative_objects_from_the_flat_state():
-    # two object slots (x, y, z, yaw), then the gripper's x, y, z and width
-    states = np.array([[0.1, 0.2, 0.0, 1.0, -0.1, 0.0, 0.05, 0.0, 0.1, 0.1, 0.2, 0.11]])
-    rel = train_module._relative_objects(states)
-    np.testing.assert_allclose(rel, [[[0.0, 1.0, -2.0], [-2.0, -1.0, -1.5]]], atol=1e-6)
-
-
-@pytest.mark.parametrize("policy", ["tiny-ar", "tiny-oft"])
-def test_object_position_head_trains_and_loads(policy, demos, tmp_path):
-    out = train(TrainConfig(policy, [demos], str(tmp_path / policy), steps=3, batch_size=8,
-                            object_weight=1.0))
-    loaded = load_policy(f"{policy}:{out}")
-    d = train_module.Demos([demos], loaded.cameras, loaded.cfg.chunk)
-    assert loaded.cfg.aux_objects == d.objects.shape[1] > 0
-    assert loaded.model.object_head.out_features == 3 * loaded.cfg.aux_objects
-
-
-def test_object_position_head_needs_backbone_queries(demos, tmp_path):
-    with pytest.raises(VlarmorError, match="tiny-ar or tiny-oft"):
-        train(TrainConfig("tiny-flow", [demos], str(tmp_path / "f"), steps=1, object_weight=1.0))

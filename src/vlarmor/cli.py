@@ -75,8 +75,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     data = [d for arg in args.data for d in arg.split(",") if d]
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
-                      batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                      object_weight=args.object_weight)
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -454,9 +453,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--object-weight", type=float, default=0.0,
-                   help="weight of an auxiliary loss: the action queries also regress every "
-                        "object's position relative to the gripper (tabletop data; ar, oft)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")

@@ -41,8 +41,6 @@ class TrainConfig:
     contrastive_weight: float = 0.1
     bin_sigma: float = 2.0  # tiny-ar: width (in bins) of the Gaussian-smoothed bin targets
     shift: int = 4
-    # weight of the auxiliary object-position head (vlarmor tabletop demonstrations only)
-    object_weight: float = 0.0
     checkpoint_every: int = 250
     seed: int = 0
 
@@ -53,7 +51,6 @@ class Demos:
     def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
-        objects: list[np.ndarray | None] = []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -77,9 +74,6 @@ class Demos:
                         images[cam].append(g["obs"][OBS_KEY[cam]][:])
                     actions.append(g[label][:].astype(np.float32))
                     proprio.append(g["obs"]["joint_states"][:].astype(np.float32))
-                    objects.append(_relative_objects(g["states"][:])
-                                   if "vlarmor_version" in f["data"].attrs and "states" in g
-                                   else None)
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
@@ -91,26 +85,12 @@ class Demos:
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
         self.instructions = instructions
-        # every object slot's position relative to the gripper, where the files carry it
-        self.objects: torch.Tensor | None = None
-        if objects and all(o is not None for o in objects):
-            slots = max(o.shape[1] for o in objects)
-            self.objects = torch.from_numpy(np.concatenate(
-                [np.pad(o, ((0, 0), (0, slots - o.shape[1]), (0, 0))) for o in objects]))
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
         self.unique_instructions = unique
 
     def __len__(self) -> int:
         return len(self.instructions)
-
-
-def _relative_objects(states: np.ndarray) -> np.ndarray:
-    """The tabletop's flat state (x, y, z, yaw per object slot, then the gripper's x, y, z and
-    width) -> [T, slots, 3] object positions minus the gripper's, in decimetres."""
-    slots = (states.shape[1] - 4) // 4
-    obj = states[:, : 4 * slots].reshape(len(states), slots, 4)[..., :3]
-    return ((obj - states[:, None, 4 * slots : 4 * slots + 3]) * 10).astype(np.float32)
 
 
 def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
@@ -137,8 +117,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     a_n = policy.normalise_actions(batch["actions"])
     p_n = policy.normalise_proprio(batch["proprio"])
     if kind == "ar":
-        out, queries = model.forward_with_queries(batch["images"], ids, mask, p_n,
-                                                  actions_n=a_n[:, :1], attention=False)
+        out = model(batch["images"], ids, mask, p_n, actions_n=a_n[:, :1], attention=False)
         target = model.bins_of(a_n[:, 0]).reshape(-1)
         logits = out.action_logits.reshape(-1, model.cfg.bins)
         if cfg.bin_sigma > 0:
@@ -149,8 +128,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
         else:
             bc = F.cross_entropy(logits, target)
     elif kind == "oft":
-        out, queries = model.forward_with_queries(batch["images"], ids, mask, p_n,
-                                                  attention=False)
+        out = model(batch["images"], ids, mask, p_n, attention=False)
         bc = (out.actions - a_n).abs().mean()
     else:
         t = torch.rand(a_n.shape[0], generator=gen)
@@ -159,13 +137,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
                     attention=False)
         bc = F.mse_loss(out.actions, noise - a_n)
     con = model.contrastive_loss(out, batch["task"])
-    loss = bc + cfg.contrastive_weight * con
-    parts = {"bc": bc.item(), "contrastive": con.item()}
-    if cfg.object_weight > 0:
-        obj = model.object_position_loss(queries, batch["objects"])
-        loss = loss + cfg.object_weight * obj
-        parts["objects"] = obj.item()
-    return loss, parts
+    return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}
 
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
@@ -196,15 +168,6 @@ def train(cfg: TrainConfig) -> Path:
     model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
     model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
     model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
-    if cfg.object_weight > 0:
-        if kind == "flow":
-            raise VlarmorError("--object-weight needs tiny-ar or tiny-oft (tiny-flow's action "
-                               "queries are in its action expert)")
-        if demos.objects is None:
-            raise VlarmorError("--object-weight needs vlarmor tabletop demonstrations (their "
-                               "`states` hold every object's position); "
-                               f"{', '.join(cfg.data)} do not all have them")
-        model_cfg.aux_objects = demos.objects.shape[1]
     model = TinyVLA(model_cfg)
     policy = TinyPolicy(model, cfg.policy)
     model.train()
@@ -238,8 +201,6 @@ def train(cfg: TrainConfig) -> Path:
             "instructions": [demos.instructions[i] for i in idx.tolist()],
             "task": demos.task_of[idx],
         }
-        if cfg.object_weight > 0:
-            batch["objects"] = demos.objects[idx]
         loss, parts = loss_of(policy, batch, gen, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -250,7 +211,7 @@ def train(cfg: TrainConfig) -> Path:
             rate = (step - first) / (time.time() - t0)
             eta = (cfg.steps - step) / max(rate, 1e-9)
             print(f"[train] {cfg.policy} step {step}/{cfg.steps} loss {loss.item():.4f} "
-                  f"({', '.join(f'{k} {v:.4f}' for k, v in parts.items())}) "
+                  f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _save_state(state_path, model, opt, step, gen)

@@ -29,9 +29,6 @@ class TinyConfig:
     bins: int = 256
     embed_dim: int = 64
     flow_steps: int = 5
-    # training only: the action queries also regress every object's position relative to the
-    # gripper (privileged simulator state), so that they gather where things are; 0 = off
-    aux_objects: int = 0
     action_q01: list[float] = field(default_factory=lambda: [-1.0] * 4)
     action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
     proprio_mean: list[float] = field(default_factory=lambda: [0.0] * 4)

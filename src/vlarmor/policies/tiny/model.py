@@ -186,11 +186,6 @@ class TinyVLA(nn.Module):
             self.expert_kv = nn.ModuleList(nn.Linear(w, 2 * e) for _ in range(cfg.depth))
             self.expert_norm = nn.LayerNorm(e)
             self.head = nn.Linear(e, cfg.action_dim)
-        if cfg.aux_objects:
-            if cfg.kind == "flow":
-                raise ValueError("the object-position head needs backbone action queries "
-                                 "(tiny-ar or tiny-oft)")
-            self.object_head = nn.Linear(w, 3 * cfg.aux_objects)
 
     # ------------------------------------------------------------------ pieces
     def grid(self) -> VisGrid:
@@ -227,22 +222,6 @@ class TinyVLA(nn.Module):
         ``flow`` with ``flow_time`` the noisy input is built from them (training), and without
         actions the actions are integrated from ``flow_noise`` (inference). Without
         ``attention`` (training) the attention fields are empty and the fused kernel runs."""
-        return self.forward_with_queries(images, ids, word_mask, proprio_n, actions_n,
-                                         flow_time, flow_noise, attention)[0]
-
-    def forward_with_queries(
-        self,
-        images: dict[str, torch.Tensor],
-        ids: torch.Tensor,
-        word_mask: torch.Tensor,
-        proprio_n: torch.Tensor | None = None,
-        actions_n: torch.Tensor | None = None,
-        flow_time: torch.Tensor | None = None,
-        flow_noise: torch.Tensor | None = None,
-        attention: bool = True,
-    ) -> tuple[ProbeOutput, torch.Tensor | None]:
-        """``forward``, and the backbone's final hidden states at the action queries
-        [B, Q, W] (None for ``flow``, whose queries live in the action expert)."""
         cfg = self.cfg
         feats, img_emb = self.visual(images)
         b = feats.shape[0]
@@ -292,7 +271,6 @@ class TinyVLA(nn.Module):
             scores.append(s)
             prefix_h.append(h)
         x = self.norm(x)
-        queries = None if cfg.kind == "flow" else x[:, q_slice]
 
         def rows(maps: list, q: slice) -> torch.Tensor:
             return torch.stack([m[:, :, q, vis_slice] for m in maps]) if attention else \
@@ -336,7 +314,7 @@ class TinyVLA(nn.Module):
             # attention of the action tokens (not the state token) to the visual prefix
             out.act_attn, out.act_attn_logits = rows(e_probs, slice(1, None)), rows(
                 e_scores, slice(1, None))
-        return out, queries
+        return out
 
     @torch.no_grad()
     def decode_ar(self, images: dict[str, torch.Tensor], ids: torch.Tensor,
@@ -404,12 +382,6 @@ class TinyVLA(nn.Module):
         return self.head(self.expert_norm(y[:, 1:])), probs, scores
 
     # ------------------------------------------------------------------ losses
-    def object_position_loss(self, queries: torch.Tensor, relative: torch.Tensor) -> torch.Tensor:
-        """MSE of every action query's estimate of the objects' positions relative to the
-        gripper, ``relative`` [B, aux_objects, 3] in decimetres."""
-        pred = self.object_head(queries).reshape(*queries.shape[:2], -1, 3)
-        return F.mse_loss(pred, relative[:, None].expand_as(pred))
-
     def contrastive_loss(self, out: ProbeOutput, task_ids: torch.Tensor) -> torch.Tensor:
         """Image-instruction InfoNCE; samples with the same instruction are all positives."""
         img = F.normalize(out.image_embedding, dim=-1)
