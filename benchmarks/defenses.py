@@ -21,6 +21,7 @@ Everything lives in ``runs/benchmarks/defenses/`` and resumes.
 
     python benchmarks/defenses.py [--suites object] [--episodes-per-task 50] [--seeds 0,1,2]
                                   [--defenses original,af,sarf] [--conditions clean,agsd]
+                                  [--ablation-conditions clean,agsd]
 """
 
 from __future__ import annotations
@@ -97,19 +98,25 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--defenses", default=",".join(["original", *DEFENSES]))
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--ablation-conditions", default="clean,agsd",
+                        help="the conditions the SARF ablations (Table IV) are evaluated under")
     args = parser.parse_args()
     suites = args.suites.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     names = args.defenses.split(",")
     conditions = args.conditions.split(",")
+    ablation_conditions = [c for c in args.ablation_conditions.split(",") if c in conditions]
     unknown = [c for c in conditions if c not in CONDITIONS] + [
         n for n in names if n != "original" and n not in DEFENSES]
     if unknown:
         raise SystemExit(f"unknown defenses or conditions: {', '.join(unknown)}")
 
-    fr: dict = {n: {c: {} for c in conditions} for n in names}
-    fr_std: dict = {n: {c: {} for c in conditions} for n in names}
-    per_task: dict = {n: {c: {} for c in conditions} for n in names}
+    def conditions_of(name: str) -> list[str]:
+        return ablation_conditions if name.startswith("sarf-") else conditions
+
+    fr: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
+    fr_std: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
+    per_task: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
     policies: dict[str, dict[str, str]] = {n: {} for n in names}
     ratio, mass, step_s = {}, {}, {}
     for suite in suites:
@@ -121,7 +128,7 @@ def main() -> None:
                     step_seconds(ROOT / "checkpoints" / suite / name))
         for name in names:
             policy = policies[name][suite]
-            for condition in conditions:
+            for condition in conditions_of(name):
                 if condition == "clean":
                     patch = None
                 elif condition == "agsd-transfer" or name == "original":
@@ -143,7 +150,7 @@ def main() -> None:
             ratio[suite], mass[suite] = attention_ratio(
                 suite, patch, policies["sarf"][suite], folder=ROOT / "heatmaps")
     for name in names:
-        for condition in conditions:
+        for condition in conditions_of(name):
             fr[name][condition]["average"] = float(np.mean(
                 [fr[name][condition][s] for s in suites]))
 
@@ -162,6 +169,7 @@ def main() -> None:
         "defense_step_seconds": {k: float(np.mean(v)) for k, v in step_s.items()},
         "episodes_per_task": args.episodes_per_task, "seeds": seeds, "suites": suites,
         "defenses": names, "conditions": conditions,
+        "ablation_conditions": ablation_conditions,
         "patch": {"area": AREA, "methods": list(METHODS), "adaptive": "re-optimised against "
                   "each defended policy with the attack's defaults (300 steps, batch 16)"},
         "threads": torch.get_num_threads(),

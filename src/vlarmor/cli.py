@@ -347,7 +347,7 @@ def _demo_policy_fr(out: Path, episodes: int) -> None:
     return results[SUITES.index(ATTACK_DEMO_SUITE)]
 
 
-ATTACK_DEMO_SUITE = "goal"
+ATTACK_DEMO_SUITE = "object"  # where tiny-ar does best, so that attacks and defenses show
 DEMO_ATTACK_STEPS = 60
 DEMO_SARF = Path(__file__).resolve().parent / "checkpoints" / "defended" / "tiny-ar-sarf"
 
