@@ -119,6 +119,7 @@ def main() -> None:
     per_task: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
     policies: dict[str, dict[str, str]] = {n: {} for n in names}
     ratio, mass, step_s = {}, {}, {}
+    ratio_original, mass_original = {}, {}
     for suite in suites:
         for name in names:
             policies[name][suite] = (
@@ -148,7 +149,10 @@ def main() -> None:
             patch = craft("agsd", suite, policy=policies["sarf"][suite],
                           folder=ROOT / "patches" / "sarf")
             ratio[suite], mass[suite] = attention_ratio(
-                suite, patch, policies["sarf"][suite], folder=ROOT / "heatmaps")
+                suite, patch, policies["sarf"][suite], folder=ROOT / "heatmaps" / "sarf")
+            # the original under its own AGSD patch, measured the same way, for comparison
+            ratio_original[suite], mass_original[suite] = attention_ratio(
+                suite, craft("agsd", suite), "tiny-ar", folder=ROOT / "heatmaps" / "original")
     for name in names:
         for condition in conditions_of(name):
             fr[name][condition]["average"] = float(np.mean(
@@ -166,6 +170,8 @@ def main() -> None:
     record("defenses", metrics, {
         "per_task_fr": per_task,
         "attn_on_patch_tokens_per_step_sarf": mass,
+        "attn_mass_ratio_original": ratio_original,
+        "attn_on_patch_tokens_per_step_original": mass_original,
         "defense_step_seconds": {k: float(np.mean(v)) for k, v in step_s.items()},
         "episodes_per_task": args.episodes_per_task, "seeds": seeds, "suites": suites,
         "defenses": names, "conditions": conditions,
