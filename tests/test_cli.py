@@ -66,8 +66,11 @@ def test_demo_runs(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--policy-episodes", "1"]) == 0
     for name in ("tasks.png", "expert_episodes.png", "summary.md", "summary.json",
                  "attack/agsd.safetensors", "attack/agsd.png", "attack/random.safetensors",
-                 "attack/heatmaps/task0.png"):
+                 "attack/heatmaps/task0.png", "attack/agsd_sarf.safetensors"):
         assert (tmp_path / name).is_file()
     printed = capsys.readouterr().out
     assert "expert success" in printed
-    assert "| tiny-ar | goal | agsd |" in printed and "| tiny-ar | goal | random |" in printed
+    assert "| tiny-ar | object | agsd |" in printed and "| tiny-ar | object | random |" in printed
+    assert "the shipped checkpoint" in printed  # SARF, made by `vlarmor defend`
+    for condition in ("clean", "agsd-transfer", "agsd"):
+        assert f"| tiny-ar + SARF | object | {condition} |" in printed
