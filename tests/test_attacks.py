@@ -125,3 +125,10 @@ def test_printability_terms_and_only_the_patch_gets_gradients(demos, checkpoints
     assert all(p.grad is None and not p.requires_grad for p in policy.model.parameters())
     meta = json.loads((tmp_path / "p.json").read_text())
     assert meta["config"]["tv_weight"] == 0.5 and len(meta["loss_curve"]) == 2
+
+
+def test_an_attack_writes_into_a_folder_that_does_not_exist_yet(demos, checkpoints, tmp_path):
+    cfg = AttackConfig("agsd", f"tiny-ar:{checkpoints['ar']}", [demos],
+                       str(tmp_path / "new" / "folder" / "patch"), steps=2, batch_size=4,
+                       val_every=1, val_frames=4)
+    assert attack(cfg).is_file()

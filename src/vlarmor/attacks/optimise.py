@@ -283,6 +283,7 @@ class Attack:
                                     "exp_avg_sq": saved["exp_avg_sq"]}
             print(f"[attack] resuming from step {state['step']}", file=sys.stderr)
         self.val_batch, self.val_placement = self._val_batch()
+        self.state_path.parent.mkdir(parents=True, exist_ok=True)  # checkpoints before _write
         t0, first = time.time(), state["step"]
         steps = cfg.steps if self.weights else 0
         while state["step"] < steps:
