@@ -165,6 +165,14 @@ class Frames:
         }
 
 
+def flow_noise(policy, n: int, gen: torch.Generator) -> torch.Tensor | None:
+    """The flow policies' integration noise for ``n`` frames (None for the others)."""
+    cfg = policy.cfg
+    if cfg.kind != "flow":
+        return None
+    return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
+
+
 def patched_images(images: dict, delta: torch.Tensor, placements: dict) -> dict:
     """Eq. 1 in every camera with a placement (a digital patch: the primary camera only)."""
     out = dict(images)
@@ -206,7 +214,7 @@ class Attack:
         val = self.frames.val
         idx = val[torch.randperm(len(val), generator=gen)[: self.cfg.val_frames]]
         batch = self.frames.batch(idx, self.policy)
-        batch["noise"] = self._noise(len(idx), gen)
+        batch["noise"] = flow_noise(self.policy, len(idx), gen)
         return batch, self._placements(batch, gen)
 
     def _placements(self, batch: dict, gen: torch.Generator) -> dict:
@@ -219,11 +227,6 @@ class Attack:
         return {c: TorchPlacement(p.mask, p.uv, p.shade * gain[:, None, None])
                 for c, p in batch["placements"].items()}
 
-    def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
-        cfg = self.policy.cfg
-        if cfg.kind != "flow":
-            return None
-        return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
 
     def terms(self, batch: dict, delta: torch.Tensor, placements: dict) -> dict[str, torch.Tensor]:
         clean, adv = probe_pair(self.policy, batch, delta, placements,
@@ -290,7 +293,7 @@ class Attack:
             idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
                                                   generator=gen)]
             batch = self.frames.batch(idx, self.policy)
-            batch["noise"] = self._noise(len(idx), gen)
+            batch["noise"] = flow_noise(self.policy, len(idx), gen)
             terms = self.terms(batch, delta, self._placements(batch, gen))
             if cfg.method in SIGNED:
                 # each term over the running mean of its magnitude, so neither dominates

@@ -29,6 +29,7 @@ from vlarmor.attacks.optimise import (
     NEEDS_CLEAN,
     SIGNED,
     Frames,
+    flow_noise,
     objective_terms,
     patched_images,
     probe_pair,
@@ -140,12 +141,6 @@ class Defense:
         self.frozen = [p for p in student.model.parameters() if id(p) not in encoder_ids]
 
     # ------------------------------------------------------------------ the two steps
-    def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
-        cfg = self.student.cfg
-        if cfg.kind != "flow":
-            return None
-        return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
-
     def attack_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator,
                     patch_opt: torch.optim.Optimizer, scale: dict[str, float]) -> float:
         """One step of the method's attack on ``delta`` against the current student."""
@@ -226,7 +221,7 @@ class Defense:
             idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
                                                   generator=gen)]
             batch = self.frames.batch(idx, self.student)
-            batch["noise"] = self._noise(len(idx), gen)
+            batch["noise"] = flow_noise(self.student, len(idx), gen)
             delta = pool[state["step"] % cfg.pool]
             attack_loss = self.attack_step(delta, batch, gen, patch_opt, state["scale"])
             terms = self.defense_step(delta, batch, gen)
