@@ -3,6 +3,10 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# the extra [hf] (timm, transformers) in a venv of its own: timm imports torchvision, which
+# installs here only beside torch 2.14.1 (a CUDA build, run on the CPU)
+HF_VENV := .venv-hf
+HF_STAMP := $(HF_VENV)/.installed
 
 .PHONY: demo test lint bench clean
 
@@ -14,12 +18,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+$(HF_STAMP): pyproject.toml
+	$(PY) -m venv $(HF_VENV)
+	$(HF_VENV)/bin/pip install --quiet --upgrade pip
+	$(HF_VENV)/bin/pip install --quiet torch==2.14.1 torchvision==0.29.1
+	$(HF_VENV)/bin/pip install --quiet -e '.[dev,hf]'
+	touch $(HF_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/vlarmor demo --out runs/demo
 
-test: $(STAMP)
+test: $(STAMP) $(HF_STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/pytest
+	$(HF_VENV)/bin/pytest tests/test_openvla.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/tabletop_speed.py
@@ -28,4 +40,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/attacks.py
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(HF_VENV) runs

@@ -456,7 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")
-    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
     p.add_argument("--suite", required=True, help="spatial, object, goal, long, or all")
     p.add_argument("--episodes-per-task", type=int, default=50)
     p.add_argument("--seeds", default="0,1,2")
@@ -481,7 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("attack", help="optimise a patch against a policy (resumes from --out)")
     p.add_argument("--method", required=True,
                    help="agsd, agsd-attn, agsd-sem, uada, upa, edpa or random")
-    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
     p.add_argument("--suite", required=True, help="spatial, object, goal or long")
     p.add_argument("--placement", default="digital",
                    help="digital (pasted into the agentview frames under EOT) or physical "
@@ -506,7 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("defend", help="fine-tune a policy's visual encoder against patches "
                                       "(SARF or AF; resumes from --out)")
     p.add_argument("--method", required=True, help="sarf or af")
-    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, or NAME:PATH")
+    p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
     p.add_argument("--suite", required=True, help="spatial, object, goal or long")
     p.add_argument("--only", help="SARF ablation: pcad or geo alone")
     p.add_argument("--without", help="SARF ablation: leave out feat, pcad or geo")

@@ -9,6 +9,7 @@ pooled image and text embeddings.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -72,10 +73,26 @@ class Probe(Protocol):
 
     name: str
     cameras: tuple[str, ...]
-    image_size: int
+    image_size: int  # the square frames ``probe`` and ``act`` take, per camera
+    chunk: int  # actions per prediction (executed open-loop)
+    model: nn.Module  # the whole network (attacks freeze it)
+    noise_shape: tuple[int, int] | None  # per-frame integration noise of flow policies
 
     @property
     def visual_encoder(self) -> nn.Module: ...
+
+    def normalise_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Benchmark actions [..., A] -> the policy's normalised units in [-1, 1]."""
+        ...
+
+    def frozen_twin(self) -> Probe:
+        """The same policy with a frozen copy of the current visual encoder and every other
+        module shared: a defense's teacher, without a second copy of the backbone."""
+        ...
+
+    def save(self, directory, extra: dict | None = None) -> None:
+        """Write a checkpoint that loads as this policy (``extra``: provenance)."""
+        ...
 
     def act(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
         """Batched closed-loop control: observations of B environments -> actions [B, A]."""
@@ -95,6 +112,22 @@ class Probe(Protocol):
         """Differentiable forward. ``images[camera]``: [B, 3, H, W] float in [0, 1];
         ``actions``: [B, T, A] environment actions for teacher forcing where needed."""
         ...
+
+
+def twin(model: nn.Module, attr: str, replacement: nn.Module) -> nn.Module:
+    """A shallow copy of ``model`` whose child ``attr`` is ``replacement``; every other
+    submodule and parameter is the original's (shared, not copied)."""
+    out = copy.copy(model)
+    out._modules = dict(model._modules)
+    out._modules[attr] = replacement
+    return out
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    out = copy.deepcopy(module)
+    for p in out.parameters():
+        p.requires_grad_(False)
+    return out.eval()
 
 
 def patch_tokens(

@@ -145,7 +145,7 @@ class Frames:
     def __init__(self, paths: list[str], policy, val_fraction: float) -> None:
         from vlarmor.train import Demos
 
-        self.demos = Demos(paths, policy.cameras, policy.cfg.chunk)
+        self.demos = Demos(paths, policy.cameras, policy.chunk)
         demo_of = self.demos.demo_of
         n_demos = int(demo_of.max()) + 1
         held_out = max(1, round(val_fraction * n_demos))
@@ -156,9 +156,14 @@ class Frames:
 
     def batch(self, idx: torch.Tensor, policy) -> dict:
         d = self.demos
+        size = (policy.image_size, policy.image_size)
+        images = {c: d.images[c][idx].permute(0, 3, 1, 2).float() / 255 for c in policy.cameras}
+        for c, img in images.items():
+            if tuple(img.shape[-2:]) != size:  # frames recorded at another resolution
+                images[c] = F.interpolate(img, size=size, mode="bilinear", antialias=True,
+                                          align_corners=False)
         return {
-            "images": {c: d.images[c][idx].permute(0, 3, 1, 2).float() / 255
-                       for c in policy.cameras},
+            "images": images,
             "instructions": [d.instructions[i] for i in idx.tolist()],
             "proprio": d.proprio[idx],
             "actions": d.actions[d.chunks[idx]],
@@ -167,10 +172,9 @@ class Frames:
 
 def flow_noise(policy, n: int, gen: torch.Generator) -> torch.Tensor | None:
     """The flow policies' integration noise for ``n`` frames (None for the others)."""
-    cfg = policy.cfg
-    if cfg.kind != "flow":
+    if policy.noise_shape is None:
         return None
-    return torch.randn(n, cfg.chunk, cfg.action_dim, generator=gen)
+    return torch.randn(n, *policy.noise_shape, generator=gen)
 
 
 def patched_images(images: dict, delta: torch.Tensor, placements: dict) -> dict:

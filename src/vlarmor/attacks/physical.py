@@ -86,7 +86,7 @@ class PhysicalFrames:
             start(done)
         print(file=sys.stderr)
         eps = [episodes[i] for i in range(len(todo))]
-        chunk = policy.cfg.chunk
+        chunk = policy.chunk
         starts = np.cumsum([0] + [len(ep["labels"]) for ep in eps])
         self.images = torch.from_numpy(np.concatenate([np.stack(ep["images"]) for ep in eps]))
         self.mask = torch.from_numpy(np.concatenate([np.stack(ep["mask"]) for ep in eps]))

@@ -1,17 +1,19 @@
 """The one teacher-student loop both defenses run, over frames from demonstrations.
 
 The teacher is the frozen clean policy on the clean frame; the student is the same policy, of
-which only the visual encoder trains, on the patched frame. Every step alternates the two
-sides of the game: first each adversarial patch of a small pool in turn takes one step of the
-method's attack against the current student (SARF: AGSD with Adam; AF: EDPA's signed steps,
-as EDPA's adversarial fine-tuning does), then the encoder takes one step on a batch whose
-first half carries that adversarial patch and whose second half a fresh uniform-noise patch,
-each under its own EOT draw. SARF and AF with the same seed see the same frames in the same
-order and the same number of them.
+which only the visual encoder trains, on the patched frame. The two share every module but the
+encoder (the teacher holds a frozen copy of the clean one): a 7B backbone is held once. Every
+step alternates the two sides of the game: first each adversarial patch of a small pool in turn
+takes one step of the method's attack against the current student (SARF: AGSD with Adam; AF:
+EDPA's signed steps, as EDPA's adversarial fine-tuning does), then the encoder takes one step
+on a batch whose first half carries that adversarial patch and whose second half a fresh
+uniform-noise patch, each under its own EOT draw. SARF and AF with the same seed see the same
+frames in the same order and the same number of them.
 
 ``<out>/defend_state.safetensors`` holds the encoder, both optimisers, the patch pool, the
 step and the random state: the same command after a kill continues where it stopped. The
-defended policy is written as a checkpoint that loads like any other (``tiny-ar:<out>``).
+defended policy is written as a checkpoint that loads like any other (``tiny-ar:<out>``,
+``openvla:<out>``).
 """
 
 from __future__ import annotations
@@ -250,9 +252,7 @@ class Defense:
 
     def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float
                ) -> Path:
-        from vlarmor.policies.tiny import save_checkpoint
-
-        save_checkpoint(self.student.model, self.out, {"defense": {
+        self.student.save(self.out, {"defense": {
             **record, "steps": state["step"], "minutes_this_run": round(minutes, 2),
             "loss_curve": state["curve"]}})
         return self.out
@@ -261,6 +261,6 @@ class Defense:
 def defend(cfg: DefenseConfig) -> Path:
     from vlarmor.policies import load_policy
 
-    teacher = load_policy(cfg.policy, cfg.suite)
     student = load_policy(cfg.policy, cfg.suite)
+    teacher = student.frozen_twin()  # before any resumed state reaches the student
     return Defense(cfg, teacher, student, Frames(cfg.data, student, cfg.val_fraction)).run()

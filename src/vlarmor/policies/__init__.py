@@ -1,6 +1,8 @@
-"""Policies by name: ``tiny-ar`` loads the shipped checkpoint, ``tiny-ar:PATH`` another.
+"""Policies by name: ``tiny-ar`` loads the shipped checkpoint, ``tiny-ar:PATH`` another;
+``openvla:DIR[:KEY]`` and ``openvla-oft:DIR[:KEY]`` a Hugging Face checkpoint directory, ``KEY``
+naming its dataset statistics (the ``unnorm_key``; by default the suite's, or the only one).
 
-A checkpoint is a directory with ``model.safetensors``; per-suite checkpoints in its
+A tiny checkpoint is a directory with ``model.safetensors``; per-suite checkpoints in its
 ``spatial/``, ``object/``, ... serve their suites, the directory's own checkpoint (multi-task)
 every other suite.
 """
@@ -13,6 +15,7 @@ from vlarmor.errors import VlarmorError
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 FAMILIES = ("tiny-ar", "tiny-oft", "tiny-flow")
+HF_FAMILIES = ("openvla", "openvla-oft")
 
 
 def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
@@ -20,7 +23,8 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
     ``suite/`` where there is one, else the directory's own (multi-task) checkpoint."""
     name, _, path = spec.partition(":")
     if name not in FAMILIES:
-        raise VlarmorError(f"unknown policy {name!r}; known policies: {', '.join(FAMILIES)}")
+        raise VlarmorError(f"unknown policy {name!r}; known policies: "
+                           f"{', '.join(FAMILIES + HF_FAMILIES)}")
     root = Path(path) if path else CHECKPOINTS / name
     if suite is not None and (root / suite / "model.safetensors").is_file():
         return root / suite
@@ -39,10 +43,25 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
 
 
 def load_policy(spec: str, suite: str | None = None):
-    """``NAME`` (the shipped checkpoint) or ``NAME:PATH`` -> a Probe; ``suite`` picks among
-    per-suite checkpoints."""
+    """``NAME`` (the shipped checkpoint), ``NAME:PATH`` or ``openvla[-oft]:DIR[:KEY]`` -> a
+    Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset statistics)."""
+    import torch
+
     from vlarmor.policies.tiny import TinyPolicy, load_checkpoint
 
-    name = spec.partition(":")[0]
+    name, _, rest = spec.partition(":")
+    if name in HF_FAMILIES:
+        from vlarmor.policies.openvla import load_openvla
+
+        if not rest:
+            raise VlarmorError(f"{name} needs a checkpoint directory: {name}:DIR[:KEY]")
+        path, key = rest, None
+        head, _, tail = rest.rpartition(":")
+        if head and not Path(rest).exists():
+            path, key = head, tail
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        return load_openvla(Path(path), name, unnorm_key=key, suite=suite, device=device,
+                            name=spec)
     model, _ = load_checkpoint(checkpoint_dir(spec, suite), kind=name.removeprefix("tiny-"))
     return TinyPolicy(model, spec)
+

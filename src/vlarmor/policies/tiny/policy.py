@@ -16,7 +16,7 @@ from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny.config import TinyConfig
 from vlarmor.policies.tiny.model import TinyVLA
 from vlarmor.policies.tiny.tokenizer import WordTokenizer
-from vlarmor.probe import ProbeOutput
+from vlarmor.probe import ProbeOutput, frozen_copy, twin
 
 OBS_KEYS = {"agentview": "agentview_rgb", "wrist": "wrist_rgb"}
 
@@ -35,12 +35,20 @@ class TinyPolicy:
         self._q99 = torch.tensor(self.cfg.action_q99)
         self._p_mean = torch.tensor(self.cfg.proprio_mean)
         self._p_std = torch.tensor(self.cfg.proprio_std)
+        self.chunk = self.cfg.chunk
+        self.noise_shape = (self.chunk, self.cfg.action_dim) if self.cfg.kind == "flow" else None
         self._queues: dict[int, list[np.ndarray]] = {}
         self._generator = torch.Generator().manual_seed(0)
 
     @property
     def visual_encoder(self) -> torch.nn.Module:
         return self.model.visual
+
+    def frozen_twin(self) -> TinyPolicy:
+        return TinyPolicy(twin(self.model, "visual", frozen_copy(self.model.visual)), self.name)
+
+    def save(self, directory: Path, extra: dict | None = None) -> None:
+        save_checkpoint(self.model, Path(directory), extra)
 
     # ------------------------------------------------------------------ normalisation
     def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
