@@ -271,3 +271,17 @@ def test_cli_bad_checkpoint_exits_2(checkpoints, tmp_path, capsys):
     assert main(["evaluate", "--policy", f"openvla:{checkpoints['openvla']}:nope", "--suite",
                  "goal", "--episodes-per-task", "1", "--out", str(tmp_path / "e")]) == 2
     assert "unknown unnorm_key 'nope'" in capsys.readouterr().err
+
+
+def test_the_gpu_step_script_runs_at_tiny_size_on_the_cpu(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu" / "openvla_step.py"
+    subprocess.run([sys.executable, str(script), "--size", "tiny", "--batch", "2", "--repeats",
+                    "1", "--out", str(tmp_path / "gpu")], check=True, capture_output=True,
+                   env={**__import__("os").environ, "CUDA_VISIBLE_DEVICES": ""})
+    result = json.loads((tmp_path / "gpu.json").read_text())
+    assert result["metrics"]["batch"] == 2 and result["metrics"]["device"] == "cpu"
+    assert result["metrics"]["agsd_step_s"] > 0 and result["metrics"]["sarf_step_s"] > 0
