@@ -31,7 +31,7 @@ demo: $(STAMP)
 test: $(STAMP) $(HF_STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/pytest
-	$(HF_VENV)/bin/pytest tests/test_openvla.py
+	$(HF_VENV)/bin/pytest tests/test_openvla.py tests/test_parallel.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/tabletop_speed.py

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -106,9 +107,14 @@ def expert_demos(suite: str, episodes_per_task: int, seed: int, directory: Path)
     from vlarmor.demos import collect
 
     cache = directory / f"demos_{suite}_{episodes_per_task}_seed{seed}.hdf5"
-    if not cache.is_file():
-        print(json.dumps(collect(suite, episodes_per_task, cache, noise=0.1, seed=seed,
+    if int(os.environ.get("RANK", "0")) > 0:  # data-parallel: the first process makes them
+        while not cache.is_file():
+            time.sleep(1)
+    elif not cache.is_file():
+        tmp = cache.with_suffix(".tmp.hdf5")
+        print(json.dumps(collect(suite, episodes_per_task, tmp, noise=0.1, seed=seed,
                                  camera_jitter=0.01)), file=sys.stderr)
+        os.replace(tmp, cache)
     return str(cache)
 
 
@@ -500,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="expert episodes per task when --data is not given")
     p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
     p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=16,
+                   help="frames per step (per process under accelerate launch / torchrun)")
     p.add_argument("--lr", type=float, default=0.02, help="Adam step size (not EDPA's)")
     p.add_argument("--tv", type=float, default=0.0, help="weight of total variation")
     p.add_argument("--nps", type=float, default=0.0, help="weight of non-printability")
@@ -522,7 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="expert episodes per task when --data is not given")
     p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
     p.add_argument("--steps", type=int, default=400)
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=16,
+                   help="frames per step (per process under accelerate launch / torchrun)")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="directory of the defended checkpoint")

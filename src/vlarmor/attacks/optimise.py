@@ -41,6 +41,7 @@ from vlarmor.attacks.objectives import (
     upa_loss,
 )
 from vlarmor.errors import VlarmorError
+from vlarmor.parallel import DataParallel, take
 from vlarmor.patch import (
     EOTConfig,
     TorchPlacement,
@@ -197,8 +198,10 @@ def probe_pair(policy, batch: dict, delta: torch.Tensor, placements: dict, need_
 
 
 class Attack:
-    def __init__(self, cfg: AttackConfig, policy, frames: Frames) -> None:
+    def __init__(self, cfg: AttackConfig, policy, frames: Frames,
+                 parallel: DataParallel | None = None) -> None:
         self.cfg, self.policy, self.frames = cfg, policy, frames
+        self.parallel = parallel or DataParallel()
         self.weights = METHODS[cfg.method]
         self.size = policy.image_size
         self.physical = cfg.placement == "physical"
@@ -293,21 +296,27 @@ class Attack:
         self.state_path.parent.mkdir(parents=True, exist_ok=True)  # checkpoints before _write
         t0, first = time.time(), state["step"]
         steps = cfg.steps if self.weights else 0
+        dp = self.parallel
         while state["step"] < steps:
-            idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
-                                                  generator=gen)]
+            # every process draws the global batch and its placements, and probes its rows
+            n = cfg.batch_size * dp.world
+            idx = self.frames.train[torch.randint(len(self.frames.train), (n,), generator=gen)]
             batch = self.frames.batch(idx, self.policy)
-            batch["noise"] = flow_noise(self.policy, len(idx), gen)
-            terms = self.terms(batch, delta, self._placements(batch, gen))
+            batch["noise"] = flow_noise(self.policy, n, gen)
+            placements = self._placements(batch, gen)
+            mine = dp.rows(n)
+            terms = self.terms(take(batch, mine), delta, take(placements, mine))
+            values = dp.mean({k: float(t.detach()) for k, t in terms.items()})
             if cfg.method in SIGNED:
                 # each term over the running mean of its magnitude, so neither dominates
-                for n, t in terms.items():
-                    v = abs(float(t.detach())) + 1e-8
-                    old = state["scale"].get(n)
-                    state["scale"][n] = v if old is None else 0.9 * old + 0.1 * v
+                for k, v in values.items():
+                    v = abs(v) + 1e-8
+                    old = state["scale"].get(k)
+                    state["scale"][k] = v if old is None else 0.9 * old + 0.1 * v
             total = self.total(terms, state["scale"], delta)
             opt.zero_grad(set_to_none=True)
             total.backward()
+            dp.mean_grads([delta])
             with torch.no_grad():
                 if cfg.method in SIGNED:
                     delta -= cfg.signed_step * delta.grad.sign()
@@ -315,8 +324,8 @@ class Attack:
                     opt.step()
                 delta.clamp_(0, 1)
             state["step"] += 1
-            state["curve"].append([state["step"], float(total.detach()),
-                                   {n: float(t.detach()) for n, t in terms.items()}])
+            state["curve"].append([state["step"], dp.mean({"t": float(total.detach())})["t"],
+                                   values])
             if state["step"] % cfg.val_every == 0 or state["step"] == steps:
                 val = self.validate(delta.detach(), state["scale"])
                 state["val_curve"].append([state["step"], val])
@@ -324,20 +333,26 @@ class Attack:
                     state["best_val"], best = val, delta.detach().clone()
                 rate = (state["step"] - first) / (time.time() - t0)
                 eta = (steps - state["step"]) / max(rate, 1e-9) / 60
-                print(f"[attack] {cfg.method} step {state['step']}/{steps} "
-                      f"loss {float(total.detach()):.4f} val {val:.4f} "
-                      f"(best {state['best_val']:.4f}) {rate:.2f} steps/s ETA {eta:.1f} min",
-                      file=sys.stderr, flush=True)
+                if dp.is_main:
+                    print(f"[attack] {cfg.method} step {state['step']}/{steps} "
+                          f"loss {float(total.detach()):.4f} val {val:.4f} "
+                          f"(best {state['best_val']:.4f}) {rate:.2f} steps/s ETA {eta:.1f} "
+                          "min", file=sys.stderr, flush=True)
                 snapshot = {**state, "delta": delta.detach(), "best": best,
                             "rng": gen.get_state()}
                 if delta in opt.state:
                     s = opt.state[delta]
                     snapshot.update(adam_step=s["step"], exp_avg=s["exp_avg"],
                                     exp_avg_sq=s["exp_avg_sq"])
-                self._save(snapshot)
+                if dp.is_main:
+                    self._save(snapshot)
         if not self.weights:
             state["best_val"] = None
-        return self._write(best, state)
+        path = self.out.with_suffix(".safetensors")
+        if dp.is_main:
+            path = self._write(best, state)
+        dp.barrier()
+        return path
 
     def _write(self, best: torch.Tensor, state: dict) -> Path:
         path = self.out.with_suffix(".safetensors")
@@ -367,7 +382,8 @@ class Attack:
 def attack(cfg: AttackConfig) -> Path:
     from vlarmor.policies import load_policy
 
-    policy = load_policy(cfg.policy, cfg.suite)
+    parallel = DataParallel()
+    policy = load_policy(cfg.policy, cfg.suite, device=parallel.device)
     if cfg.placement == "physical":
         from vlarmor.attacks.physical import PhysicalFrames
 
@@ -375,4 +391,4 @@ def attack(cfg: AttackConfig) -> Path:
                                 cfg.seed, cfg.val_fraction)
     else:
         frames = Frames(cfg.data, policy, cfg.val_fraction)
-    return Attack(cfg, policy, frames).run()
+    return Attack(cfg, policy, frames, parallel).run()

@@ -45,6 +45,7 @@ from vlarmor.defenses.objectives import (
     pcad_loss,
 )
 from vlarmor.errors import VlarmorError
+from vlarmor.parallel import DataParallel, take
 from vlarmor.patch import EOTConfig, sample_placements, side_for_area
 from vlarmor.probe import patch_tokens
 from vlarmor.runinfo import run_record
@@ -121,8 +122,10 @@ def defense_terms(names, teacher, student_adv, student_clean=None, tau_attn: flo
 
 
 class Defense:
-    def __init__(self, cfg: DefenseConfig, teacher, student, frames: Frames) -> None:
+    def __init__(self, cfg: DefenseConfig, teacher, student, frames: Frames,
+                 parallel: DataParallel | None = None) -> None:
         self.cfg, self.teacher, self.student, self.frames = cfg, teacher, student, frames
+        self.parallel = parallel or DataParallel()
         self.attack = DEFENSES[cfg.method]
         self.attack_weights = METHODS[self.attack]
         self.size = student.image_size
@@ -145,9 +148,14 @@ class Defense:
     # ------------------------------------------------------------------ the two steps
     def attack_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator,
                     patch_opt: torch.optim.Optimizer, scale: dict[str, float]) -> float:
-        """One step of the method's attack on ``delta`` against the current student."""
-        placements = {"agentview": sample_placements(len(batch["instructions"]), self.size,
-                                                     self.cfg.area, gen, self.eot)}
+        """One step of the method's attack on ``delta`` against the current student, over
+        this process's rows of the global ``batch``."""
+        dp = self.parallel
+        n = len(batch["instructions"])
+        placements = {"agentview": sample_placements(n, self.size, self.cfg.area, gen,
+                                                     self.eot)}
+        mine = dp.rows(n)
+        batch, placements = take(batch, mine), take(placements, mine)
         clean, adv = probe_pair(self.student, batch, delta, placements,
                                  bool(NEEDS_CLEAN & self.attack_weights.keys()))
         k_patch = patch_tokens({c: p.full_mask() for c, p in placements.items()},
@@ -156,24 +164,27 @@ class Defense:
         terms = objective_terms(self.attack_weights, clean, adv, gt_n, k_patch,
                                 self.cfg.tau_nce)
         if self.attack in SIGNED:  # each term over the running mean of its magnitude
-            for n, t in terms.items():
-                v = abs(float(t.detach())) + 1e-8
-                scale[n] = v if n not in scale else 0.9 * scale[n] + 0.1 * v
-        total = sum(w * terms[n] / scale.get(n, 1.0) for n, w in self.attack_weights.items())
+            for k, v in dp.mean({k: float(t.detach()) for k, t in terms.items()}).items():
+                v = abs(v) + 1e-8
+                scale[k] = v if k not in scale else 0.9 * scale[k] + 0.1 * v
+        total = sum(w * terms[k] / scale.get(k, 1.0) for k, w in self.attack_weights.items())
         # the gradient of the patch alone: the encoder's gradients belong to the defense step
         (grad,) = torch.autograd.grad(total, delta)
+        delta.grad = grad
+        dp.mean_grads([delta])
         with torch.no_grad():
             if self.attack in SIGNED:
-                delta -= self.cfg.signed_step * grad.sign()
+                delta -= self.cfg.signed_step * delta.grad.sign()
             else:
-                delta.grad = grad
                 patch_opt.step()
-                delta.grad = None
+            delta.grad = None
             delta.clamp_(0, 1)
-        return float(total.detach())
+        return dp.mean({"t": float(total.detach())})["t"]
 
     def defense_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator
                      ) -> dict[str, torch.Tensor]:
+        """The defense's objectives over this process's rows of the global ``batch``: its first
+        half carries ``delta``, the second half a fresh random patch."""
         n = len(batch["instructions"])
         half = n // 2
         random_patch = torch.rand(3, self.side, self.side, generator=gen)
@@ -184,7 +195,10 @@ class Defense:
                             {cam: placements.rows(0, half)})[cam]
         rnd_part = patched_images({cam: images[cam][half:]}, random_patch,
                             {cam: placements.rows(half, n)})[cam]
-        patched = {**images, cam: torch.cat([adv_part, rnd_part])}
+        mine = self.parallel.rows(n)
+        batch = take(batch, mine)
+        images = take(images, mine)
+        patched = {**images, cam: torch.cat([adv_part, rnd_part])[mine]}
         args = (batch["instructions"], batch["proprio"], batch["actions"])
         noise = batch.get("noise")
         with torch.no_grad():
@@ -217,13 +231,15 @@ class Defense:
         record = {"defense_config": asdict(cfg), "weights": cfg.weights, "attack": self.attack,
                   "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
                   "run": run_record()}
-        (self.out / "defend_config.json").write_text(json.dumps(record, indent=2) + "\n")
+        if self.parallel.is_main:
+            (self.out / "defend_config.json").write_text(json.dumps(record, indent=2) + "\n")
         t0, first = time.time(), state["step"]
+        dp = self.parallel
         while state["step"] < cfg.steps:
-            idx = self.frames.train[torch.randint(len(self.frames.train), (cfg.batch_size,),
-                                                  generator=gen)]
+            n = cfg.batch_size * dp.world  # the global batch; each process probes its rows
+            idx = self.frames.train[torch.randint(len(self.frames.train), (n,), generator=gen)]
             batch = self.frames.batch(idx, self.student)
-            batch["noise"] = flow_noise(self.student, len(idx), gen)
+            batch["noise"] = flow_noise(self.student, n, gen)
             delta = pool[state["step"] % cfg.pool]
             attack_loss = self.attack_step(delta, batch, gen, patch_opt, state["scale"])
             terms = self.defense_step(delta, batch, gen)
@@ -232,23 +248,29 @@ class Defense:
             total.backward()
             if any(p.grad is not None for p in self.frozen):
                 raise RuntimeError("a parameter outside the visual encoder received a gradient")
+            dp.mean_grads(self.encoder.parameters())
             opt.step()
             state["step"] += 1
-            state["curve"].append([state["step"], float(total.detach()), attack_loss,
-                                   {k: float(v.detach()) for k, v in terms.items()}])
-            if state["step"] % cfg.checkpoint_every == 0 or state["step"] == cfg.steps:
+            values = dp.mean({k: float(v.detach()) for k, v in terms.items()})
+            state["curve"].append([state["step"], dp.mean({"t": float(total.detach())})["t"],
+                                   attack_loss, values])
+            if dp.is_main and (state["step"] % cfg.checkpoint_every == 0
+                               or state["step"] == cfg.steps):
                 tensors = {f"encoder.{k}": v for k, v in self.encoder.state_dict().items()}
                 tensors.update({f"pool.{i}": d for i, d in enumerate(pool)})
                 save_state(self.state_path, tensors, {"encoder": opt, "patches": patch_opt},
                            gen, state)
-            if state["step"] % 10 == 0 or state["step"] == cfg.steps:
+            if dp.is_main and (state["step"] % 10 == 0 or state["step"] == cfg.steps):
                 rate = (state["step"] - first) / (time.time() - t0)
                 eta = (cfg.steps - state["step"]) / max(rate, 1e-9) / 60
                 parts = ", ".join(f"{k} {float(v.detach()):.4f}" for k, v in terms.items())
                 print(f"[defend] {cfg.method} step {state['step']}/{cfg.steps} loss "
                       f"{float(total.detach()):.4f} ({parts}; {self.attack} {attack_loss:.4f}) "
                       f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
-        return self._write(pool, state, record, (time.time() - t0) / 60)
+        if dp.is_main:
+            self._write(pool, state, record, (time.time() - t0) / 60)
+        dp.barrier()
+        return self.out
 
     def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float
                ) -> Path:
@@ -261,6 +283,8 @@ class Defense:
 def defend(cfg: DefenseConfig) -> Path:
     from vlarmor.policies import load_policy
 
-    student = load_policy(cfg.policy, cfg.suite)
+    parallel = DataParallel()
+    student = load_policy(cfg.policy, cfg.suite, device=parallel.device)
     teacher = student.frozen_twin()  # before any resumed state reaches the student
-    return Defense(cfg, teacher, student, Frames(cfg.data, student, cfg.val_fraction)).run()
+    return Defense(cfg, teacher, student, Frames(cfg.data, student, cfg.val_fraction),
+                   parallel).run()

@@ -42,9 +42,11 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
     return root  # load_checkpoint names what is missing
 
 
-def load_policy(spec: str, suite: str | None = None):
+def load_policy(spec: str, suite: str | None = None, device: str | None = None):
     """``NAME`` (the shipped checkpoint), ``NAME:PATH`` or ``openvla[-oft]:DIR[:KEY]`` -> a
-    Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset statistics)."""
+    Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset statistics).
+    ``device``: where an OpenVLA goes (default: the GPU if there is one); tiny VLAs run on the
+    CPU."""
     import torch
 
     from vlarmor.policies.tiny import TinyPolicy, load_checkpoint
@@ -59,7 +61,7 @@ def load_policy(spec: str, suite: str | None = None):
         head, _, tail = rest.rpartition(":")
         if head and not Path(rest).exists():
             path, key = head, tail
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         return load_openvla(Path(path), name, unnorm_key=key, suite=suite, device=device,
                             name=spec)
     model, _ = load_checkpoint(checkpoint_dir(spec, suite), kind=name.removeprefix("tiny-"))

@@ -1,0 +1,62 @@
+"""Data parallelism through Accelerate: two CPU processes on gloo take the same steps as one
+process with twice the batch, and a data-parallel defense ends with one checkpoint."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("accelerate")
+
+from vlarmor.demos import collect  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
+    collect("goal", 1, path, noise=0.1)
+    return str(path)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(args: list[str], processes: int) -> None:
+    launcher = ([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node",
+                 str(processes), "--master_port", str(_free_port()), "-m", "vlarmor"]
+                if processes > 1
+                else [sys.executable, "-m", "vlarmor"])
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(launcher + args, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_two_processes_take_the_steps_of_one_with_twice_the_batch(demos, tmp_path):
+    # agsd-attn and uada are means over frames; the InfoNCE terms compare frames with each
+    # other and see only their process's rows
+    common = ["attack", "--method", "agsd-attn", "--policy", "tiny-ar", "--suite", "goal",
+              "--data", demos, "--steps", "3", "--seed", "3"]
+    _run([*common, "--batch-size", "4", "--out", str(tmp_path / "one")], 1)
+    _run([*common, "--batch-size", "2", "--out", str(tmp_path / "two")], 2)
+    one = json.loads((tmp_path / "one.json").read_text())["loss_curve"]
+    two = json.loads((tmp_path / "two.json").read_text())["loss_curve"]
+    # the losses of the same global batches under the same patch updates (the patches
+    # themselves are not compared texel by texel: Adam's first steps move every texel by the
+    # step size whatever its gradient, so float noise in texels the loss hardly sees flips
+    # their direction)
+    assert len(one) == len(two) == 3
+    for (_, a, terms_a), (_, b, terms_b) in zip(one, two, strict=True):
+        assert abs(a - b) <= 1e-4 * max(1.0, abs(a))
+        assert terms_a.keys() == terms_b.keys()
+
+def test_a_data_parallel_defense_writes_one_checkpoint(demos, tmp_path):
+    _run(["defend", "--method", "sarf", "--policy", "tiny-ar", "--suite", "goal", "--data",
+          demos, "--steps", "2", "--batch-size", "2", "--out", str(tmp_path / "d")], 2)
+    assert (tmp_path / "d" / "model.safetensors").is_file()
+    assert (tmp_path / "d" / "defend_state.safetensors").is_file()
