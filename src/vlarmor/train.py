@@ -41,9 +41,6 @@ class TrainConfig:
     contrastive_weight: float = 0.1
     bin_sigma: float = 2.0  # tiny-ar: width (in bins) of the Gaussian-smoothed bin targets
     shift: int = 4
-    # sampling weight of the frames whose action chunk reaches a gripper change (the release is
-    # one frame per demonstration: at weight 1 an L1 head learns to never let go)
-    event_weight: float = 1.0
     checkpoint_every: int = 250
     seed: int = 0
 
@@ -94,14 +91,6 @@ class Demos:
 
     def __len__(self) -> int:
         return len(self.instructions)
-
-    def gripper_events(self) -> torch.Tensor:
-        """[N] bool: frames whose action chunk holds a gripper command other than their own
-        (the frames just before a grasp or a release, and a chunk's worth before it)."""
-        grip = self.actions[:, -1] > 0
-        return (grip[self.chunks] != grip[:, None]).any(1) | torch.cat(
-            [torch.tensor([False]), (grip[1:] != grip[:-1]) & (self.demo_of[1:] ==
-                                                              self.demo_of[:-1])])
 
 
 def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
@@ -197,18 +186,13 @@ def train(cfg: TrainConfig) -> Path:
                 "instructions": len(demos.unique_instructions),
                 "run": run_record()}
     (out / "train_config.json").write_text(json.dumps(run_info, indent=2) + "\n")
-    weights = None
-    if cfg.event_weight != 1.0:
-        weights = torch.ones(len(demos))
-        weights[demos.gripper_events()] = cfg.event_weight
     t0, first = time.time(), step
     while step < cfg.steps:
         lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup) * (
             0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = (torch.randint(0, len(demos), (cfg.batch_size,), generator=gen) if weights is None
-               else torch.multinomial(weights, cfg.batch_size, replacement=True, generator=gen))
+        idx = torch.randint(0, len(demos), (cfg.batch_size,), generator=gen)
         batch = {
             "images": {c: augment(demos.images[c][idx].permute(0, 3, 1, 2).float() / 255,
                                   cfg.shift, gen) for c in model_cfg.cameras},
