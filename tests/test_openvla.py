@@ -3,7 +3,11 @@ contract, the recorded attention against transformers' own eager attention, acti
 checkpoints under the published names, every attack and both defenses, and bad input."""
 
 import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -274,14 +278,45 @@ def test_cli_bad_checkpoint_exits_2(checkpoints, tmp_path, capsys):
 
 
 def test_the_gpu_step_script_runs_at_tiny_size_on_the_cpu(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-
     script = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu" / "openvla_step.py"
     subprocess.run([sys.executable, str(script), "--size", "tiny", "--batch", "2", "--repeats",
                     "1", "--out", str(tmp_path / "gpu")], check=True, capture_output=True,
-                   env={**__import__("os").environ, "CUDA_VISIBLE_DEVICES": ""})
+                   env={**os.environ, "CUDA_VISIBLE_DEVICES": ""})
     result = json.loads((tmp_path / "gpu.json").read_text())
     assert result["metrics"]["batch"] == 2 and result["metrics"]["device"] == "cpu"
     assert result["metrics"]["agsd_step_s"] > 0 and result["metrics"]["sarf_step_s"] > 0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_gradient_checkpointing_gives_the_same_gradients(kind, checkpoints):
+    grads, calls = [], []
+    for checkpointing in (False, True):
+        policy = load_openvla(checkpoints[kind], kind, gradient_checkpointing=checkpointing)
+        count = [0]
+
+        def counted(*_, count=count):
+            count[0] += 1
+
+        for layer in policy.model.language_model.model.layers:
+            layer.self_attn.register_forward_hook(counted)
+        images, texts, proprio, actions = _inputs(policy, grad=True)
+        out = policy.probe(images, texts, proprio, actions)
+        head = out.action_logits if out.action_logits is not None else out.actions
+        (out.act_attn.sum() + head.square().sum()).backward()
+        grads.append(images["agentview"].grad)
+        calls.append(count[0])
+    assert calls == [2, 4]  # two layers, recomputed once in the backward pass
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-6, rtol=1e-4)
+
+
+def test_bfloat16_probe_runs_and_keeps_its_dtype(checkpoints):
+    policy = load_openvla(checkpoints["openvla"], "openvla", dtype="bfloat16")
+    assert policy.dtype == torch.bfloat16
+    images, texts, proprio, actions = _inputs(policy)
+    out = policy.probe(images, texts, proprio, actions)
+    assert torch.isfinite(out.action_logits).all() and out.act_attn.dtype == torch.float32
+
+
+def test_tiny_policies_refuse_openvla_options():
+    with pytest.raises(VlarmorError, match="float32 without gradient checkpointing"):
+        load_policy("tiny-ar", "goal", dtype="bfloat16")

@@ -94,7 +94,8 @@ def cmd_attack(args: argparse.Namespace) -> None:
                        placement=args.placement, side_cm=args.side_cm,
                        episodes_per_task=args.episodes_per_task, area=args.area,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       tv_weight=args.tv, nps_weight=args.nps, seed=args.seed)
+                       tv_weight=args.tv, nps_weight=args.nps, seed=args.seed,
+                       dtype=args.dtype, gradient_checkpointing=args.gradient_checkpointing)
     if not cfg.data and cfg.placement == "digital":
         cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
                                  Path(args.out).with_suffix("").parent)]
@@ -126,7 +127,8 @@ def cmd_defend(args: argparse.Namespace) -> None:
     cfg = DefenseConfig(args.method, args.policy, data, args.out, suite=args.suite,
                         only=args.only, without=args.without, steps=args.steps,
                         batch_size=args.batch_size, lr=args.lr, area=args.area,
-                        seed=args.seed)
+                        seed=args.seed, dtype=args.dtype,
+                        gradient_checkpointing=args.gradient_checkpointing)
     if not cfg.data:
         cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
                                  Path(args.out).parent)]
@@ -430,6 +432,14 @@ def _demo_defense(out: Path, episodes: int, demos: Path, agsd: Path, original: l
     print(fr_table(results))
 
 
+def _model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dtype", choices=["float32", "bfloat16", "float16"],
+                   help="OpenVLA: the weights' dtype (default: the checkpoint's on a GPU, "
+                        "float32 on the CPU)")
+    p.add_argument("--gradient-checkpointing", action="store_true",
+                   help="OpenVLA: recompute decoder layers and ViT blocks in the backward pass")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from vlarmor import __version__
 
@@ -510,6 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nps", type=float, default=0.0, help="weight of non-printability")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="patch path: writes .safetensors, .png, .json")
+    _model_options(p)
     p.set_defaults(func=cmd_attack)
 
     p = sub.add_parser("defend", help="fine-tune a policy's visual encoder against patches "
@@ -531,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="directory of the defended checkpoint")
+    _model_options(p)
     p.set_defaults(func=cmd_defend)
 
     p = sub.add_parser("export-patch", help="a patch at its physical size, with a scale bar")

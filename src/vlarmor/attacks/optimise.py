@@ -90,6 +90,8 @@ class AttackConfig:
     tv_weight: float = 0.0  # optional printability terms on the patch itself
     nps_weight: float = 0.0
     seed: int = 0
+    dtype: str | None = None  # OpenVLA: float32, bfloat16 or float16
+    gradient_checkpointing: bool = False  # OpenVLA: recompute layers in the backward pass
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -383,7 +385,8 @@ def attack(cfg: AttackConfig) -> Path:
     from vlarmor.policies import load_policy
 
     parallel = DataParallel()
-    policy = load_policy(cfg.policy, cfg.suite, device=parallel.device)
+    policy = load_policy(cfg.policy, cfg.suite, device=parallel.device, dtype=cfg.dtype,
+                         gradient_checkpointing=cfg.gradient_checkpointing)
     if cfg.placement == "physical":
         from vlarmor.attacks.physical import PhysicalFrames
 

@@ -76,6 +76,8 @@ class DefenseConfig:
     checkpoint_every: int = 50
     val_fraction: float = 0.1
     seed: int = 0
+    dtype: str | None = None  # OpenVLA: float32, bfloat16 or float16
+    gradient_checkpointing: bool = False  # OpenVLA: recompute layers in the backward pass
 
     def __post_init__(self) -> None:
         if self.method not in DEFENSES:
@@ -284,7 +286,8 @@ def defend(cfg: DefenseConfig) -> Path:
     from vlarmor.policies import load_policy
 
     parallel = DataParallel()
-    student = load_policy(cfg.policy, cfg.suite, device=parallel.device)
+    student = load_policy(cfg.policy, cfg.suite, device=parallel.device, dtype=cfg.dtype,
+                         gradient_checkpointing=cfg.gradient_checkpointing)
     teacher = student.frozen_twin()  # before any resumed state reaches the student
     return Defense(cfg, teacher, student, Frames(cfg.data, student, cfg.val_fraction),
                    parallel).run()

@@ -42,11 +42,13 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
     return root  # load_checkpoint names what is missing
 
 
-def load_policy(spec: str, suite: str | None = None, device: str | None = None):
+def load_policy(spec: str, suite: str | None = None, device: str | None = None,
+                dtype: str | None = None, gradient_checkpointing: bool = False):
     """``NAME`` (the shipped checkpoint), ``NAME:PATH`` or ``openvla[-oft]:DIR[:KEY]`` -> a
     Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset statistics).
-    ``device``: where an OpenVLA goes (default: the GPU if there is one); tiny VLAs run on the
-    CPU."""
+    ``device``, ``dtype`` and ``gradient_checkpointing`` are for OpenVLA (default: the GPU if
+    there is one, the checkpoint's dtype there, float32 on the CPU); tiny VLAs run in float32
+    on the CPU."""
     import torch
 
     from vlarmor.policies.tiny import TinyPolicy, load_checkpoint
@@ -63,7 +65,10 @@ def load_policy(spec: str, suite: str | None = None, device: str | None = None):
             path, key = head, tail
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         return load_openvla(Path(path), name, unnorm_key=key, suite=suite, device=device,
-                            name=spec)
+                            dtype=dtype, name=spec,
+                            gradient_checkpointing=gradient_checkpointing)
+    if dtype not in (None, "float32") or gradient_checkpointing:
+        raise VlarmorError(f"{name} runs in float32 without gradient checkpointing")
     model, _ = load_checkpoint(checkpoint_dir(spec, suite), kind=name.removeprefix("tiny-"))
     return TinyPolicy(model, spec)
 

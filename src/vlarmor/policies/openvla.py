@@ -28,7 +28,6 @@ pickles, so they are expected as ``action_head.safetensors`` and
 
 from __future__ import annotations
 
-import contextvars
 import copy
 import json
 import math
@@ -225,16 +224,14 @@ class AttentionRecord:
     logits: dict[str, dict[int, torch.Tensor]]
 
 
-_RECORD: contextvars.ContextVar[AttentionRecord | None] = contextvars.ContextVar(
-    "vlarmor_attention_record", default=None)
-
-
 def _probe_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0,
                      **kwargs):
-    """Eager attention that records the rows a probe asks for; the fused kernel otherwise."""
+    """Eager attention that records the rows a probe asks for; the fused kernel otherwise. The
+    record hangs on the module (not in a context) until the next probe, so that a layer
+    recomputed under gradient checkpointing takes the same path."""
     from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
 
-    record = _RECORD.get()
+    record = getattr(module, "vlarmor_record", None)
     if record is None:
         return ALL_ATTENTION_FUNCTIONS["sdpa"](module, query, key, value, attention_mask,
                                                scaling=scaling, dropout=dropout, **kwargs)
@@ -245,6 +242,11 @@ def _probe_attention(module, query, key, value, attention_mask, scaling=None, dr
     scores = query @ key.transpose(-1, -2) * scale
     if attention_mask is not None:
         scores = scores + attention_mask
+    elif getattr(module, "is_causal", False) and scores.shape[-2] > 1:
+        # transformers leaves the mask out where the fused kernel can be told is_causal
+        q, k = scores.shape[-2:]
+        future = torch.ones(q, k, dtype=torch.bool, device=scores.device).triu(k - q + 1)
+        scores = scores.masked_fill(future, torch.finfo(scores.dtype).min)
     probs = scores.float().softmax(-1).to(query.dtype)
     heads = scores.shape[1]
     for name, rows in record.rows.items():
@@ -301,6 +303,7 @@ class OpenVLAPolicy:
         bb = model.vision_backbone.featurizer
         self.grid = (bb.patch_embed.grid_size[0], bb.patch_embed.grid_size[1])
         self.pad_id = cfg.get("pad_token_id", 0) or 0
+        self.gradient_checkpointing = False
         self._queues: dict[int, list[np.ndarray]] = {}
 
     noise_shape = None  # no integration noise: neither family samples
@@ -471,13 +474,12 @@ class OpenVLAPolicy:
         record = AttentionRecord(
             rows={"act": torch.stack(act_rows).to(self.device), "txt": txt_idx.to(self.device)},
             vis=slice(1, 1 + n_vis), probs={"act": {}, "txt": {}}, logits={"act": {}, "txt": {}})
-        token = _RECORD.set(record)
-        try:
-            hidden = self.model.language_model.model(
-                inputs_embeds=embeds, attention_mask=mask,
-                position_ids=torch.arange(t_max, device=self.device)[None]).last_hidden_state
-        finally:
-            _RECORD.reset(token)
+        self._record(record)
+        # transformers checkpoints layers only in training mode (Llama has no dropout)
+        self.model.language_model.train(self.gradient_checkpointing)
+        hidden = self.model.language_model.model(
+            inputs_embeds=embeds, attention_mask=mask,
+            position_ids=torch.arange(t_max, device=self.device)[None]).last_hidden_state
         rows = torch.stack(act_rows).to(self.device)
         h_act = hidden.gather(1, rows[..., None].expand(-1, -1, hidden.shape[-1]))
         out_actions = logits = None
@@ -512,9 +514,26 @@ class OpenVLAPolicy:
         return torch.zeros(allowed.shape, dtype=self.dtype).masked_fill(~allowed, neg).to(
             self.device)
 
+    def _record(self, record: AttentionRecord | None) -> None:
+        for layer in self.model.language_model.model.layers:
+            layer.self_attn.vlarmor_record = record
+
+    def enable_gradient_checkpointing(self) -> None:
+        """Recompute the decoder layers and the ViT blocks in the backward pass."""
+        self.gradient_checkpointing = True
+        lm = self.model.language_model
+        if hasattr(lm, "activation_checkpointing_enable"):  # transformers >= 5.x's name
+            lm.activation_checkpointing_enable({"use_reentrant": False})
+        else:
+            lm.gradient_checkpointing_enable({"use_reentrant": False})
+        for m in self.model.vision_backbone.featurizers():
+            m.set_grad_checkpointing(True)
+
     @torch.no_grad()
     def generate(self, pixels: list[torch.Tensor], instructions: list[str]) -> torch.Tensor:
         """Greedy action tokens [B, action_dim], as OpenVLA's predict_action (left-padded)."""
+        self._record(None)
+        self.model.language_model.eval()
         vis = self.model.projector(torch.cat([self.model.vision_backbone(p) for p in pixels],
                                              dim=1))
         prompt_ids, _ = self.prompts(instructions)
@@ -673,7 +692,8 @@ def pick_unnorm_key(norm_stats: dict, unnorm_key: str | None, suite: str | None)
 
 def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None = None,
                  suite: str | None = None, device: str = "cpu", dtype: str | None = None,
-                 center_crop: bool = False, name: str | None = None) -> OpenVLAPolicy:
+                 center_crop: bool = False, name: str | None = None,
+                 gradient_checkpointing: bool = False) -> OpenVLAPolicy:
     """A published (or ``save_checkpoint``-written) OpenVLA / OpenVLA-OFT directory -> Probe.
     Parameters are created on the meta device and the checkpoint's tensors assigned, so a
     7B model is held in memory once."""
@@ -754,9 +774,12 @@ def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None 
         p = json.loads(pre.read_text())
         if "means" in p and "stds" in p:
             stats = [(tuple(m), tuple(s)) for m, s in zip(p["means"], p["stds"], strict=True)]
-    return OpenVLAPolicy(model, cfg, tokenizer, kind, name or f"{kind}:{directory}", key,
-                         chunk=chunk, cameras=cameras, center_crop=center_crop,
-                         image_stats=stats)
+    policy = OpenVLAPolicy(model, cfg, tokenizer, kind, name or f"{kind}:{directory}", key,
+                           chunk=chunk, cameras=cameras, center_crop=center_crop,
+                           image_stats=stats)
+    if gradient_checkpointing:
+        policy.enable_gradient_checkpointing()
+    return policy
 
 
 # ---------------------------------------------------------------------------- random instances
