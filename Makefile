@@ -11,11 +11,14 @@ HF_STAMP := $(HF_VENV)/.installed
 .PHONY: demo test lint bench clean
 
 $(STAMP): pyproject.toml
+	# LIBERO renders offscreen through EGL on Mesa
+	ldconfig -p | grep -q libEGL.so.1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	  apt-get install -y -qq libegl1 libegl-mesa0 libgl1 libosmesa6 libglfw3)
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	# The CPU build of torch first, so that nothing else pulls a CUDA build.
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,libero]'
 	touch $(STAMP)
 
 $(HF_STAMP): pyproject.toml

@@ -169,11 +169,24 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             side_cm = args.side_cm or _patch_meta(args.patch).get("side_cm", 20.0)
             condition += "-physical"
     results = []
-    for suite in _suites(args.suite):
+    libero = args.env == "libero"
+    if args.env not in ("tabletop", "libero"):
+        raise VlarmorError(f"unknown benchmark {args.env!r}; known: tabletop, libero")
+    if libero and args.heatmaps:
+        raise VlarmorError("--heatmaps runs on the tabletop for now")
+    suites = [s.strip() for s in args.suite.split(",")] if libero else _suites(args.suite)
+    num_envs = args.num_envs or (4 if libero else 50)
+    for suite in suites:
+        if libero:
+            from vlarmor.envs.libero import suite_tasks as libero_tasks
+
+            libero_tasks(suite)  # an unknown suite is named before the policy loads
         policy = load_policy(args.policy, suite)
         cfg = EvalConfig(args.policy, suite, args.episodes_per_task, _seeds(args.seeds),
-                         args.camera_jitter, args.num_envs, condition, digest,
-                         args.placement if args.patch else "digital", side_cm)
+                         args.camera_jitter, num_envs, condition, digest,
+                         args.placement if args.patch else "digital", side_cm,
+                         env=args.env, max_steps=args.max_steps,
+                         task_ids=_seeds(args.tasks) if args.tasks else None)
         out = None
         if args.out:
             out = Path(args.out) / suite if args.suite == "all" or "," in args.suite \
@@ -448,7 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("data", help="write expert demonstrations (robomimic/LIBERO HDF5)")
-    p.add_argument("--suite", required=True, help="spatial, object, goal, long, or all")
+    p.add_argument("--suite", required=True,
+                   help="spatial, object, goal, long, or all; LIBERO: libero_spatial, ...")
     p.add_argument("--episodes-per-task", type=int, default=50)
     p.add_argument("--out", required=True, help="output .hdf5 (per-suite files for 'all')")
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
@@ -479,7 +493,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--camera-jitter", type=float, default=0.01,
                    help="std (m) of the per-episode agentview pose jitter, drawn from the seed")
-    p.add_argument("--num-envs", type=int, default=50)
+    p.add_argument("--num-envs", type=int, default=None,
+                   help="environments run side by side (default: 50 tabletop, 4 LIBERO)")
+    p.add_argument("--env", default="tabletop", help="tabletop or libero")
+    p.add_argument("--tasks", help="a subset of the suite's task ids, e.g. 0,3")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="LIBERO: step limit instead of the protocol's (quick looks)")
     p.add_argument("--out", help="run directory (default: runs/evaluate/<policy>_<suite>_...)")
     p.add_argument("--json", action="store_true", help="one JSON object per suite")
     p.add_argument("--patch", help="a patch (.safetensors from `vlarmor attack`, or a PNG)")

@@ -1,4 +1,4 @@
-"""Closed-loop rollouts of a policy on the tabletop, with batched inference.
+"""Closed-loop rollouts of a policy on the tabletop or LIBERO, with batched inference.
 
 Trial k of a task starts from the task's initial state k (as LIBERO's evaluation does); the
 evaluation seed draws each episode's randomness (the camera jitter) from (seed, task, k), so
@@ -25,6 +25,8 @@ from vlarmor.evaluate.ledger import Ledger
 from vlarmor.patch import TorchPlacement, apply_patch, sample_placements, validate_patch
 from vlarmor.runinfo import run_record
 
+ENVS = ("tabletop", "libero")
+
 
 @dataclass
 class EvalConfig:
@@ -39,11 +41,18 @@ class EvalConfig:
     placement: str = "digital"  # or "physical": the patch lies on the table
     side_cm: float = 0.0  # physical: the patch's side on the table
     weights_sha256: str = ""  # the policy's weights (filled in by ``evaluate``)
+    env: str = "tabletop"  # or "libero"
+    max_steps: int | None = None  # LIBERO: instead of the protocol's limit (quick looks)
+    task_ids: list[int] | None = None  # a subset of the suite's tasks (default: all)
 
     def key(self) -> str:
-        """A short hash of everything that changes the outcomes (not num_envs)."""
+        """A short hash of everything that changes the outcomes (not num_envs). The fields
+        added later are left out at their defaults, so older run directories keep their key."""
         d = asdict(self)
         d.pop("num_envs")
+        for name, default in (("env", "tabletop"), ("max_steps", None), ("task_ids", None)):
+            if d[name] == default:
+                d.pop(name)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
     def default_dir(self) -> Path:
@@ -160,9 +169,28 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     if cfg.weights_sha256 and cfg.weights_sha256 != weights:
         raise VlarmorError("the evaluation's weights_sha256 is not the given policy's")
     cfg = replace(cfg, weights_sha256=weights)
+    if cfg.env not in ENVS:
+        raise VlarmorError(f"unknown benchmark {cfg.env!r}; known: {', '.join(ENVS)}")
+    libero = cfg.env == "libero"
+    if libero and patch is not None and cfg.placement == "physical":
+        raise VlarmorError("physical patches in LIBERO are not built yet; use --placement "
+                           "digital")
+    if not libero and cfg.max_steps is not None:
+        raise VlarmorError("--max-steps is for LIBERO; the tabletop's tasks have their limits")
     scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,
                                                    cfg.side_cm)
-    tasks = suite_tasks(cfg.suite)
+    if libero:
+        from vlarmor.envs import libero as libero_env
+
+        tasks = libero_env.suite_tasks(cfg.suite)
+    else:
+        tasks = suite_tasks(cfg.suite)
+    if cfg.task_ids is not None:
+        known = {t.task_id for t in tasks}
+        unknown = sorted(set(cfg.task_ids) - known)
+        if unknown:
+            raise VlarmorError(f"{cfg.suite} has no task {unknown[0]} (tasks 0..{len(tasks) - 1})")
+        tasks = [t for t in tasks if t.task_id in set(cfg.task_ids)]
     if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
             f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {cfg.episodes_per_task}")
@@ -187,8 +215,11 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     t0, finished = time.time(), total - len(todo)
     resumed = finished
     if todo:
-        env = TabletopVecEnv(cfg.suite, num_envs=min(cfg.num_envs, len(todo)),
-                             image_size=policy.image_size, camera_jitter=cfg.camera_jitter)
+        n_envs = min(cfg.num_envs, len(todo))
+        env = (libero_env.LiberoVecEnv(cfg.suite, n_envs, policy.image_size, cfg.max_steps)
+               if libero else TabletopVecEnv(cfg.suite, num_envs=n_envs,
+                                            image_size=policy.image_size,
+                                            camera_jitter=cfg.camera_jitter))
         slots: dict[int, tuple[int, int, int]] = {}
 
         def start(free: list[int]) -> None:
@@ -209,7 +240,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             obs = {k: v[ids] for k, v in env.observation.items()}
             if scene is not None:
                 obs = scene.observe(env, obs, ids)
-            actions = np.zeros((env.num_envs, 4))
+            actions = np.zeros((env.num_envs, env.action_dim))
             actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
             _, _, term, trunc, info = env.step(actions)
             ended = [e for e in ids if term[e] or trunc[e]]
@@ -228,6 +259,8 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
                 start(ended)
         if not quiet:
             print(file=sys.stderr)
+        if libero:
+            env.close()
     rows = ledger.rows()
     ledger.close()
     results = {"policy": cfg.policy, "suite": cfg.suite, "condition": cfg.condition,

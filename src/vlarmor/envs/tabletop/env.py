@@ -112,6 +112,8 @@ def validate_pose(pose: PatchPose) -> None:
 class TabletopVecEnv:
     """``num_envs`` tabletop environments of one suite, stepped together."""
 
+    action_dim = 4  # dx, dy, dz, gripper
+
     cameras = render.CAMERAS
 
     def __init__(

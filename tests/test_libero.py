@@ -1,0 +1,124 @@
+"""LIBERO smoke tests: create an environment, restore an official initial state, step it, run
+a short evaluation through the ledger and resume a killed one; bad input."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero")
+
+from vlarmor.cli import main  # noqa: E402
+from vlarmor.envs import libero  # noqa: E402
+from vlarmor.errors import VlarmorError  # noqa: E402
+from vlarmor.evaluate import EvalConfig, evaluate  # noqa: E402
+from vlarmor.evaluate.ledger import Ledger  # noqa: E402
+
+SUITE = "libero_object"
+
+
+class OpenGripper:
+    """A policy that holds still with the gripper open (7-dim LIBERO actions)."""
+
+    name = "open-gripper"
+    cameras = ("agentview", "wrist")
+    image_size = 64
+    model = None
+
+    def __init__(self, crash_after: int | None = None) -> None:
+        self.calls, self.crash_after = 0, crash_after
+
+    def act(self, obs, instructions, env_ids=None):
+        self.calls += 1
+        if self.crash_after is not None and self.calls > self.crash_after:
+            raise KeyboardInterrupt
+        assert obs["agentview_rgb"].shape[1:] == (64, 64, 3)
+        out = np.zeros((len(instructions), 7))
+        out[:, -1] = -1.0
+        return out
+
+    def reset(self, env_ids=None):
+        pass
+
+
+def test_suites_tasks_and_the_protocols_step_limits():
+    tasks = libero.suite_tasks(SUITE)
+    assert len(tasks) == 10 and tasks[0].max_steps == 280
+    assert "basket" in tasks[0].instruction
+    assert libero.max_steps_of("libero_spatial") == 220
+    assert libero.max_steps_of("libero_10") == 520 and libero.max_steps_of("libero_10_swap") == 520
+    assert libero.init_states(SUITE, 0).shape[0] == libero.INIT_STATES_PER_TASK
+
+
+def test_frames_are_rotated_and_resized_as_openvla_evaluates():
+    frame = np.zeros((256, 256, 3), np.uint8)
+    frame[:64, :64] = 255  # top-left
+    out = libero.process_frame(frame, 224)
+    assert out.shape == (224, 224, 3)
+    assert out[-20:, -20:].mean() > 240 and out[:20, :20].mean() < 15  # now bottom-right
+
+
+def test_an_initial_state_restores_the_same_episode_and_steps():
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=2)
+    try:
+        env.reset_envs([0], [0], [3], [7])
+        first = {k: v.copy() for k, v in env.observation.items()}
+        assert first["agentview_rgb"].shape == (1, 64, 64, 3)
+        assert first["joint_states"].shape == (1, 8)
+        env.reset_envs([0], [0], [3], [7])
+        np.testing.assert_array_equal(first["agentview_rgb"], env.observation["agentview_rgb"])
+        np.testing.assert_allclose(first["joint_states"], env.observation["joint_states"],
+                                   atol=1e-6)
+        action = np.array([[0.5, 0, 0, 0, 0, 0, -1.0]])
+        _, _, term, trunc, info = env.step(action)
+        assert info["steps"][0] == 1 and not term[0] and not trunc[0]
+        moved = env.observation["joint_states"][0, :3] - first["joint_states"][0, :3]
+        assert abs(moved[0]) > 1e-3  # the end effector follows the command
+        _, _, term, trunc, _ = env.step(action)
+        assert trunc[0] and not env.active[0]
+        with pytest.raises(VlarmorError, match=r"actions \(1, 7\)"):
+            env.step(np.zeros((1, 4)))
+    finally:
+        env.close()
+
+
+def _cfg(**kw):
+    return EvalConfig("open-gripper", SUITE, episodes_per_task=1, seeds=[0, 1], num_envs=2,
+                      env="libero", max_steps=3, task_ids=[0, 1], **kw)
+
+
+def test_a_killed_libero_evaluation_resumes_with_the_same_episodes(tmp_path):
+    whole = evaluate(_cfg(), OpenGripper(), tmp_path / "whole", quiet=True)
+    assert whole["episodes"] == 4 and whole["fr_mean"] == 1.0
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(_cfg(), OpenGripper(crash_after=4), tmp_path / "killed", quiet=True)
+    partial = Ledger(tmp_path / "killed" / "ledger.sqlite")
+    assert 0 < len(partial.rows()) < 4
+    partial.close()
+    resumed = evaluate(_cfg(), OpenGripper(), tmp_path / "killed", quiet=True)
+    a = Ledger(tmp_path / "whole" / "ledger.sqlite").rows()
+    b = Ledger(tmp_path / "killed" / "ledger.sqlite").rows()
+    assert sorted(a) == sorted(b) and resumed["episodes"] == 4
+
+
+def test_unknown_libero_suite_exits_2(tmp_path, capsys):
+    assert main(["evaluate", "--env", "libero", "--policy", "tiny-ar", "--suite",
+                 "libero_nowhere", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown LIBERO suite 'libero_nowhere'" in err and "libero_spatial" in err
+
+
+def test_missing_extra_or_egl_is_one_line_naming_what_to_install(monkeypatch):
+    import ctypes
+    import sys
+
+    monkeypatch.setitem(sys.modules, "libero.libero", None)
+    with pytest.raises(VlarmorError, match=r"pip install 'vlarmor\[libero\]'"):
+        libero.require_libero()
+    monkeypatch.undo()
+
+    def no_egl(name, *args, **kwargs):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setattr(ctypes, "CDLL", no_egl)
+    with pytest.raises(VlarmorError, match="apt-get install libegl1"):
+        libero.require_libero()
