@@ -122,3 +122,17 @@ def test_missing_extra_or_egl_is_one_line_naming_what_to_install(monkeypatch):
     monkeypatch.setattr(ctypes, "CDLL", no_egl)
     with pytest.raises(VlarmorError, match="apt-get install libegl1"):
         libero.require_libero()
+
+
+def test_the_expert_puts_the_object_in_the_basket():
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64)
+    expert = libero.LiberoExpert(env)
+    try:
+        env.reset_envs([0], [0], [0], [0])
+        expert.reset([0])
+        term = trunc = np.zeros(1, bool)
+        while not (term[0] or trunc[0]):
+            _, _, term, trunc, _ = env.step(expert.act([0]))
+        assert term[0], f"the expert ended in phase {expert.phase[0]}"
+    finally:
+        env.close()

@@ -169,6 +169,7 @@ class LiberoVecEnv:
         self.instructions = [""] * num_envs
         self.steps = np.zeros(num_envs, np.int64)
         self.active = np.zeros(num_envs, bool)
+        self.raw: list[dict | None] = [None] * num_envs  # the simulator's own observations
         self._envs: list = [None] * num_envs
         self._task_of = [-1] * num_envs
 
@@ -185,6 +186,7 @@ class LiberoVecEnv:
         return self._envs[e]
 
     def _store(self, e: int, obs: dict) -> None:
+        self.raw[e] = obs
         self.observation["agentview_rgb"][e] = process_frame(obs["agentview_image"],
                                                              self.image_size)
         self.observation["wrist_rgb"][e] = process_frame(obs["robot0_eye_in_hand_image"],
@@ -225,9 +227,111 @@ class LiberoVecEnv:
         info = {"steps": self.steps.copy(), "success": term.copy(), "active": self.active.copy()}
         return self.observation, np.zeros(self.num_envs), term, trunc, info
 
+    def goal(self, e: int) -> list:
+        """The BDDL goal of slot ``e``'s task: [[predicate, object, target], ...]."""
+        return self._envs[e].env.parsed_problem["goal_state"]
+
     def close(self) -> None:
         for env in self._envs:
             if env is not None:
                 env.close()
         self._envs = [None] * self.num_envs
         self._task_of = [-1] * self.num_envs
+
+
+# ---------------------------------------------------------------------------- the expert
+
+GRASP_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "done")
+
+
+class LiberoExpert:
+    """A scripted pick-and-place expert from privileged object poses and the BDDL goal (the
+    first ``In`` / ``On`` predicate): above the object, down until the fingers stop, close,
+    lift 25 cm above where the object stood, over the target, down to 15 cm above it (into a
+    container) or 6 cm (onto something), open.
+    Bowls are taken by the rim (4 cm off their centre along the fingers' closing axis);
+    everything else from the top, at its centre. Delta commands saturate at 2.5 cm of error
+    (the controller moves at most 5 cm per step at 1)."""
+
+    RIM = 0.04
+    GAIN = 2.0 / 0.05
+
+    def __init__(self, env: LiberoVecEnv) -> None:
+        self.env = env
+        n = env.num_envs
+        self.phase = ["done"] * n
+        self.timer = [0] * n
+        self.heights: list[list[float]] = [[] for _ in range(n)]
+        self.base = [0.0] * n
+        self.task: list[tuple[str, str]] = [("", "")] * n
+        self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
+
+    def reset(self, env_ids: list[int]) -> None:
+        for e in env_ids:
+            predicate, obj, target = self.env.goal(e)[0][:3]
+            if predicate.lower() not in ("in", "on"):
+                raise VlarmorError(f"the LIBERO expert does pick-and-place (In/On goals), "
+                                   f"not {predicate!r}")
+            self.task[e] = (obj, target)
+            self.drop[e] = 0.15 if target.endswith("_contain_region") else 0.06
+            self.phase[e], self.timer[e], self.heights[e] = "approach", 0, []
+            self.base[e] = float(self.env.raw[e][obj + "_pos"][2])
+
+    def _target(self, obs: dict, name: str) -> np.ndarray:
+        body = name.removesuffix("_contain_region")
+        if body + "_pos" not in obs:
+            raise VlarmorError(f"the LIBERO expert cannot place into {name!r}")
+        return obs[body + "_pos"]
+
+    def act(self, env_ids: list[int]) -> np.ndarray:
+        out = np.zeros((len(env_ids), 7))
+        for i, e in enumerate(env_ids):
+            out[i] = self._act_one(e)
+        return out
+
+    def _act_one(self, e: int) -> np.ndarray:
+        obs = self.env.raw[e]
+        obj, target = self.task[e]
+        eef = obs["robot0_eef_pos"]
+        o = np.array(obs[obj + "_pos"], dtype=np.float64)
+        g = np.array(self._target(obs, target), dtype=np.float64)
+        if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
+            o[1] += self.RIM
+            g[1] += self.RIM
+        phase, grip = self.phase[e], -1.0
+        lift_z = self.base[e] + 0.25
+        goal = eef.copy()
+        if phase == "approach":
+            goal = np.array([o[0], o[1], o[2] + 0.10])
+        elif phase == "descend":
+            goal = np.array([o[0], o[1], o[2]])
+        elif phase in ("close", "lift", "carry", "lower"):
+            grip = 1.0
+            goal = {"close": eef, "lift": np.array([eef[0], eef[1], lift_z]),
+                    "carry": np.array([g[0], g[1], lift_z]),
+                    "lower": np.array([g[0], g[1], g[2] + self.drop[e]])}[phase]
+        err = goal - eef
+        action = np.zeros(7)
+        action[:3] = np.clip(err * self.GAIN, -1.0, 1.0)
+        action[6] = grip
+        self._advance(e, err, eef)
+        return action
+
+    def _advance(self, e: int, err: np.ndarray, eef: np.ndarray) -> None:
+        phase = self.phase[e]
+        tol = 0.02 if phase in ("lift", "carry") else 0.01
+        if phase in ("approach", "descend", "lift", "carry", "lower") and np.abs(err).max() < tol:
+            self.phase[e] = GRASP_PHASES[GRASP_PHASES.index(phase) + 1]
+            self.timer[e] = 0
+        elif phase in ("close", "release"):
+            self.timer[e] += 1
+            if self.timer[e] >= (10 if phase == "close" else 20):
+                self.phase[e], self.timer[e] = GRASP_PHASES[GRASP_PHASES.index(phase) + 1], 0
+        if self.phase[e] == "descend":  # the fingers have stopped: close where they are
+            h = self.heights[e]
+            h.append(float(eef[2]))
+            centred = np.abs(err[:2]).max() < 0.005
+            if len(h) > 6 and h[-7] - h[-1] < 0.002 and (centred or len(h) > 25):
+                self.phase[e], self.timer[e] = "close", 0
+        else:
+            self.heights[e] = []
