@@ -1,12 +1,14 @@
 """LIBERO: the scripted expert's success rate per suite (the bar: at least 90% on libero_object
-and libero_spatial, 5 episodes per task).
+and libero_spatial, 5 episodes per task). Not named libero.py: this folder is on the import
+path, and that name would hide the libero package.
 
 Trial k of each task starts from the suite's initial state k, after the protocol's 10 wait
 steps, with the protocol's step limit; success is the environment's own done flag. Writes
 ``benchmarks/results/libero.json`` (``expert_success``; the policy, attack and Ray metrics of
 the same file come with the later parts of the LIBERO issue).
 
-    python benchmarks/libero.py --suites libero_object,libero_spatial --episodes-per-task 5
+    python benchmarks/libero_benchmark.py --suites libero_object,libero_spatial \
+        --episodes-per-task 5
 """
 
 from __future__ import annotations
