@@ -8,10 +8,13 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 pytest.importorskip("accelerate")
 
 from vlarmor.demos import collect  # noqa: E402
+from vlarmor.parallel import DataParallel, take  # noqa: E402
+from vlarmor.patch import sample_placements  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -60,3 +63,17 @@ def test_a_data_parallel_defense_writes_one_checkpoint(demos, tmp_path):
           demos, "--steps", "2", "--batch-size", "2", "--out", str(tmp_path / "d")], 2)
     assert (tmp_path / "d" / "model.safetensors").is_file()
     assert (tmp_path / "d" / "defend_state.safetensors").is_file()
+
+
+def test_each_process_takes_its_contiguous_rows_of_every_part_of_a_batch():
+    dp = DataParallel()
+    dp.rank, dp.world = 1, 2
+    gen = torch.Generator().manual_seed(0)
+    placements = sample_placements(4, 64, 0.05, gen)
+    batch = {"images": {"agentview": torch.arange(4)[:, None]}, "instructions": list("abcd"),
+             "noise": None, "placements": {"agentview": placements}}
+    mine = take(batch, dp.rows(4))
+    assert mine["images"]["agentview"].tolist() == [[2], [3]]
+    assert mine["instructions"] == ["c", "d"] and mine["noise"] is None
+    assert torch.equal(mine["placements"]["agentview"].mask, placements.mask[2:4])
+    assert torch.equal(mine["placements"]["agentview"].origin, placements.origin[2:4])
