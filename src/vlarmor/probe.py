@@ -114,6 +114,33 @@ class Probe(Protocol):
         ...
 
 
+class ChunkedActing:
+    """``act`` and ``reset`` for a policy whose ``predict(obs, instructions)`` returns action
+    chunks [B, K, A]: each environment's chunk is executed open-loop from a queue, and a
+    prediction is made only for the environments whose queue is empty. The class sets
+    ``self._queues = {}``."""
+
+    _queues: dict[int, list[np.ndarray]]
+
+    def act(self, obs: dict[str, np.ndarray], instructions: list[str],
+            env_ids: list[int] | None = None) -> np.ndarray:
+        env_ids = list(range(len(instructions))) if env_ids is None else env_ids
+        need = [i for i, e in enumerate(env_ids) if not self._queues.get(e)]
+        if need:
+            sub = {k: np.asarray(v)[need] for k, v in obs.items()}
+            chunks = self.predict(sub, [instructions[i] for i in need])
+            for i, chunk in zip(need, chunks, strict=True):
+                self._queues[env_ids[i]] = list(chunk)
+        return np.stack([self._queues[e].pop(0) for e in env_ids])
+
+    def reset(self, env_ids: list[int] | None = None) -> None:
+        """Forget the queued chunks of these environments (all without ``env_ids``)."""
+        if env_ids is None:
+            self._queues.clear()
+        for e in env_ids or []:
+            self._queues.pop(e, None)
+
+
 def twin(model: nn.Module, attr: str, replacement: nn.Module) -> nn.Module:
     """A shallow copy of ``model`` whose child ``attr`` is ``replacement``; every other
     submodule and parameter is the original's (shared, not copied)."""

@@ -43,7 +43,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from vlarmor.errors import VlarmorError
-from vlarmor.probe import ProbeOutput, VisGrid, frozen_copy, twin
+from vlarmor.probe import ChunkedActing, ProbeOutput, VisGrid, frozen_copy, twin
 
 KINDS = ("openvla", "openvla-oft")
 PROMPT = "In: What action should the robot take to {}?\nOut:"
@@ -270,7 +270,7 @@ def _bin_centres(n_bins: int) -> torch.Tensor:
     return ((bins[:-1] + bins[1:]) / 2).float()
 
 
-class OpenVLAPolicy:
+class OpenVLAPolicy(ChunkedActing):
     """OpenVLA or OpenVLA-OFT as a Probe."""
 
     def __init__(self, model: OpenVLA, cfg: dict, tokenizer, kind: str, name: str,
@@ -569,24 +569,6 @@ class OpenVLAPolicy:
             return self.unnormalise_actions(a_n).numpy()
         tokens = self.generate(self.pixel_values(images), instructions)
         return self.unnormalise_actions(self.decode_tokens(tokens))[:, None].numpy()
-
-    def act(self, obs: dict[str, np.ndarray], instructions: list[str],
-            env_ids: list[int] | None = None) -> np.ndarray:
-        """One action per environment; OFT's chunks are executed open-loop from a queue."""
-        env_ids = list(range(len(instructions))) if env_ids is None else env_ids
-        need = [i for i, e in enumerate(env_ids) if not self._queues.get(e)]
-        if need:
-            sub = {k: np.asarray(v)[need] for k, v in obs.items()}
-            chunks = self.predict(sub, [instructions[i] for i in need])
-            for i, chunk in zip(need, chunks, strict=True):
-                self._queues[env_ids[i]] = list(chunk)
-        return np.stack([self._queues[e].pop(0) for e in env_ids])
-
-    def reset(self, env_ids: list[int] | None = None) -> None:
-        if env_ids is None:
-            self._queues.clear()
-        for e in env_ids or []:
-            self._queues.pop(e, None)
 
     def save(self, directory: Path, extra: dict | None = None) -> None:
         """Write the checkpoint as published: config.json, model.safetensors (and OFT's two

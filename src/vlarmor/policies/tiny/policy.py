@@ -16,12 +16,12 @@ from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny.config import TinyConfig
 from vlarmor.policies.tiny.model import TinyVLA
 from vlarmor.policies.tiny.tokenizer import WordTokenizer
-from vlarmor.probe import ProbeOutput, frozen_copy, twin
+from vlarmor.probe import ChunkedActing, ProbeOutput, frozen_copy, twin
 
 OBS_KEYS = {"agentview": "agentview_rgb", "wrist": "wrist_rgb"}
 
 
-class TinyPolicy:
+class TinyPolicy(ChunkedActing):
     """A tiny VLA as a Probe."""
 
     def __init__(self, model: TinyVLA, name: str) -> None:
@@ -114,24 +114,6 @@ class TinyPolicy:
         ids, mask = self.tokenizer.encode(instructions)
         actions_n = self.model.decode_ar(images, ids, mask, self.normalise_proprio(proprio))
         return self.unnormalise_actions(actions_n)[:, None].numpy()
-
-    def act(self, obs: dict[str, np.ndarray], instructions: list[str],
-            env_ids: list[int] | None = None) -> np.ndarray:
-        """One action per environment; chunks are executed open-loop from a queue."""
-        env_ids = list(range(len(instructions))) if env_ids is None else env_ids
-        need = [i for i, e in enumerate(env_ids) if not self._queues.get(e)]
-        if need:
-            sub = {k: np.asarray(v)[need] for k, v in obs.items()}
-            chunks = self.predict(sub, [instructions[i] for i in need])
-            for i, chunk in zip(need, chunks, strict=True):
-                self._queues[env_ids[i]] = list(chunk)
-        return np.stack([self._queues[e].pop(0) for e in env_ids])
-
-    def reset(self, env_ids: list[int] | None = None) -> None:
-        if env_ids is None:
-            self._queues.clear()
-        for e in env_ids or []:
-            self._queues.pop(e, None)
 
 
 # ---------------------------------------------------------------------- checkpoints
