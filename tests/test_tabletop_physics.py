@@ -34,7 +34,26 @@ def pick_and_place(env, slot: int, to_xy, release_z: float) -> None:
     drive(env, (x, y, 0.2), 1)
     drive(env, (*to_xy, 0.2), 1)
     drive(env, (*to_xy, release_z), 1)
-    drive(env, (*to_xy, release_z), -1, steps=1)
+    drive(env, (*to_xy, release_z), -1, steps=3)
+
+
+def test_release_takes_three_steps_of_opening_and_closing_again_keeps_the_hold():
+    env = scene_with({"red cube": (0.0, 0.0)})
+    x, y, z = env._obj_pos[0, 0]
+    drive(env, (x, y, z + 0.1), -1, steps=10)  # within the goal suite's step limit
+    drive(env, (x, y, z + 0.01), -1, steps=10)
+    drive(env, (x, y, z + 0.01), 1, steps=6)
+    drive(env, (x, y, 0.1), 1, steps=10)
+    width = scene.CATALOGUE["red cube"].grasp_width
+    assert env._held[0] == 0 and np.isclose(env._grip_width[0], width)
+    drive(env, (x, y, 0.1), -1, steps=2)  # the fingers open, the cube is still held
+    assert env._held[0] == 0 and np.isclose(env._grip_width[0], width + 2 * scene.GRIPPER_RATE)
+    drive(env, (x, y, 0.1), 1, steps=3)  # closing again tightens back onto the cube
+    assert env._held[0] == 0 and np.isclose(env._grip_width[0], width)
+    drive(env, (x, y, 0.1), -1, steps=2)
+    assert env._held[0] == 0
+    drive(env, (x, y, 0.1), -1, steps=1)  # third step of opening: it slips out and drops
+    assert env._held[0] == -1 and env._obj_pos[0, 0, 2] == 0.0
 
 
 def test_grasp_carry_and_drop_onto_a_plate():

@@ -63,7 +63,10 @@ class ScriptedExpert:
             actions[:, :3] += self.rng.normal(0.0, self.noise, (self.env.num_envs, 3))
         if self.perturb > 0:
             n = self.env.num_envs
-            start = (self.burst_left == 0) & (self.rng.random(n) < self.perturb)
+            # no burst while releasing: carried off as the fingers open, the object would
+            # drop off target with nothing left to correct
+            start = (self.burst_left == 0) & (self.rng.random(n) < self.perturb) & (
+                self.phase != RELEASE)
             self.burst_left[start] = self.rng.integers(2, 6, start.sum())
             self.burst_dir[start] = self.rng.uniform(-1.0, 1.0, (start.sum(), 3))
             on = self.burst_left > 0
@@ -113,8 +116,9 @@ class ScriptedExpert:
                 target = np.array([px, py, carry_z])
             else:
                 target = np.array([px, py, top + 0.012 - offset])
-        elif phase == RELEASE:
-            self.phase[e], self.timer[e] = RETREAT, 0
+        elif phase == RELEASE:  # open, holding still, until the object slips out
+            if not held:
+                self.phase[e], self.timer[e] = RETREAT, 0
         elif phase == RETREAT:
             self.timer[e] += 1
             target = np.array([grip[0], grip[1], grip[2] + 0.05])

@@ -90,7 +90,17 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
                 if carried[q]:
                     obj_pos[n, q] += delta
         close = a[3] > 0.0
-        if h >= 0 and not close:
+        if h >= 0:
+            # the fingers open gradually around a held object; it slips out only once they
+            # are RELEASE_OPENING past its width, so releasing takes several steps
+            held_width = 2.0 * min(cat_half[obj_cat[n, h], 0], cat_half[obj_cat[n, h], 1])
+            if close:
+                grip_width[n] = max(grip_width[n] - scene.GRIPPER_RATE, held_width)
+            else:
+                grip_width[n] = min(grip_width[n] + scene.GRIPPER_RATE,
+                                    scene.GRIPPER_MAX_WIDTH)
+            if grip_width[n] < min(held_width + scene.RELEASE_OPENING, scene.GRIPPER_MAX_WIDTH):
+                continue
             # release: drop onto the highest support under the object's centre
             _carried(rest_on[n], h, carried)
             px, py, pz = obj_pos[n, h, 0], obj_pos[n, h, 1], obj_pos[n, h, 2]
@@ -114,8 +124,6 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
                     obj_pos[n, q, 2] += dz
             rest_on[n, h] = support
             held[n] = -1
-            h = -1
-        if h >= 0:
             continue
         before = grip_width[n]
         if close:
