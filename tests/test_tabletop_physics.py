@@ -56,6 +56,21 @@ def test_release_takes_three_steps_of_opening_and_closing_again_keeps_the_hold()
     assert env._held[0] == -1 and env._obj_pos[0, 0, 2] == 0.0
 
 
+def test_a_bowl_nearly_as_wide_as_the_open_fingers_also_takes_three_steps_to_release():
+    env = scene_with({"black bowl": (0.0, 0.0)})
+    x, y, z = env._obj_pos[0, 0]
+    drive(env, (x, y, z + 0.1), -1, steps=10)
+    drive(env, (x, y, z + 0.01), -1, steps=10)
+    drive(env, (x, y, z + 0.01), 1, steps=2)
+    assert env._held[0] == 0
+    drive(env, (x, y, 0.1), 1, steps=10)
+    for _ in range(scene.RELEASE_STEPS - 1):
+        drive(env, (x, y, 0.1), -1, steps=1)
+        assert env._held[0] == 0 and env._grip_width[0] == scene.GRIPPER_MAX_WIDTH
+    drive(env, (x, y, 0.1), -1, steps=1)
+    assert env._held[0] == -1
+
+
 def test_grasp_carry_and_drop_onto_a_plate():
     env = scene_with({"red cube": (-0.1, 0.0), "plate": (0.15, 0.05)})
     env._max_steps[:] = 10_000

@@ -145,6 +145,7 @@ class TabletopVecEnv:
         self._grip_width = np.full(n, scene.GRIPPER_MAX_WIDTH)
         self._held = np.full(n, -1, np.int64)
         self._held_offset = np.zeros((n, 3))
+        self._opening = np.zeros(n, np.int64)
         self._goals = np.full((n, MAX_GOALS, 3), -1, np.int64)
         self._prims = np.zeros((n, m + render.N_GRIPPER_PRIMS, render.PRIM_FIELDS))
         self._active = np.zeros(n, np.bool_)
@@ -255,6 +256,7 @@ class TabletopVecEnv:
         self._grip_pos[e] = state["gripper"]
         self._grip_width[e] = scene.GRIPPER_MAX_WIDTH
         self._held[e] = -1
+        self._opening[e] = 0
         self._goals[e] = goal_codes(task, MAX_GOALS)
         self._active[e] = True
         self._success[e] = False
@@ -349,7 +351,7 @@ class TabletopVecEnv:
             raise VlarmorError(f"action for env {e} is not finite: {a[e].tolist()}")
         physics.step(
             a, self._active, self._obj_pos, self._obj_yaw, self._obj_cat, self._rest_on,
-            self._grip_pos, self._grip_width, self._held, self._held_offset,
+            self._grip_pos, self._grip_width, self._held, self._held_offset, self._opening,
             self._cat["shape"], self._cat["half"], self._cat["flags"],
             scene.WORKSPACE_LOW, scene.WORKSPACE_HIGH,
         )

@@ -67,8 +67,9 @@ def _chain_reaches(rest_on, a, b):
 
 @njit(cache=True)
 def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_width, held,
-         held_offset, cat_shape, cat_half, cat_flags, low, high):
-    """Advance every active environment by one action [dx, dy, dz, gripper] in [-1, 1]."""
+         held_offset, opening, cat_shape, cat_half, cat_flags, low, high):
+    """Advance every active environment by one action [dx, dy, dz, gripper] in [-1, 1].
+    ``opening`` counts the net steps of opening around the held object."""
     n_env, n_obj = obj_cat.shape
     carried = np.zeros(n_obj, np.bool_)
     for n in range(n_env):
@@ -91,15 +92,16 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
                     obj_pos[n, q] += delta
         close = a[3] > 0.0
         if h >= 0:
-            # the fingers open gradually around a held object; it slips out only once they
-            # are RELEASE_OPENING past its width, so releasing takes several steps
+            # a held object slips out only after RELEASE_STEPS steps of opening (closing
+            # again takes one back), so releasing, as on a real gripper, takes several frames
             held_width = 2.0 * min(cat_half[obj_cat[n, h], 0], cat_half[obj_cat[n, h], 1])
             if close:
                 grip_width[n] = max(grip_width[n] - scene.GRIPPER_RATE, held_width)
-            else:
-                grip_width[n] = min(grip_width[n] + scene.GRIPPER_RATE,
-                                    scene.GRIPPER_MAX_WIDTH)
-            if grip_width[n] < min(held_width + scene.RELEASE_OPENING, scene.GRIPPER_MAX_WIDTH):
+                opening[n] = max(opening[n] - 1, 0)
+                continue
+            grip_width[n] = min(grip_width[n] + scene.GRIPPER_RATE, scene.GRIPPER_MAX_WIDTH)
+            opening[n] += 1
+            if opening[n] < scene.RELEASE_STEPS:
                 continue
             # release: drop onto the highest support under the object's centre
             _carried(rest_on[n], h, carried)
@@ -124,6 +126,7 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
                     obj_pos[n, q, 2] += dz
             rest_on[n, h] = support
             held[n] = -1
+            opening[n] = 0
             continue
         before = grip_width[n]
         if close:

@@ -24,9 +24,9 @@ LAYOUT_HALF_Y = 0.19
 MAX_DELTA = 0.02  # metres per step at |action| = 1
 GRIPPER_MAX_WIDTH = 0.11
 GRIPPER_RATE = 0.025  # finger opening change per step
-# how far past a held object's width the fingers open before it slips out: three steps of
-# opening, as a real gripper takes, so that a demonstration holds more than one release frame
-RELEASE_OPENING = 0.06
+# steps of opening before a held object slips out, as a real gripper takes several frames:
+# so a demonstration holds that many release frames rather than one
+RELEASE_STEPS = 3
 GRIPPER_HOME = np.array([0.0, -0.12, 0.22])
 
 BOX, CYLINDER = 0, 1
