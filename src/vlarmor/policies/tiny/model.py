@@ -101,27 +101,16 @@ def conv_stem(patch_size: int, width: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def sincos_positions(grid: int, width: int) -> torch.Tensor:
-    """Fixed 2D sine-cosine embeddings of a grid x grid token layout, [1, grid^2, width]: a
-    quarter of the channels each for sin x, cos x, sin y, cos y over geometric frequencies."""
-    y, x = torch.meshgrid(torch.arange(grid, dtype=torch.float32),
-                          torch.arange(grid, dtype=torch.float32), indexing="ij")
-    quarter = width // 4
-    omega = 1.0 / 10000 ** (torch.arange(quarter) / quarter)
-    ox, oy = x.reshape(-1, 1) * omega, y.reshape(-1, 1) * omega
-    return torch.cat([ox.sin(), ox.cos(), oy.sin(), oy.cos()], 1)[None]
-
-
 class VisualEncoder(nn.Module):
     """A small ViT over patch tokens of each camera (shared weights, a camera embedding)."""
 
     def __init__(self, cfg: TinyConfig) -> None:
         super().__init__()
         self.patch = conv_stem(cfg.patch_size, cfg.width)
-        # learnt, but started from sine-cosine positions: from a small random start, trained
-        # tokens barely say where they are (a linear probe reads a token's grid cell with
-        # R^2 0.41 after 2,900 steps on spatial, against 0.94 from this start)
-        self.pos = nn.Parameter(sincos_positions(cfg.grid, cfg.width))
+        # learnt from small random values: tiny-ar started from full-scale 2D sine-cosine
+        # positions (commit 0cfb05f) grasped the object suite's target far less often
+        # (issue 3's notes)
+        self.pos = nn.Parameter(torch.randn(1, cfg.grid * cfg.grid, cfg.width) * 0.02)
         self.camera = nn.Parameter(torch.randn(len(cfg.cameras), 1, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.vit_depth))
         self.norm = nn.LayerNorm(cfg.width)
