@@ -55,6 +55,12 @@ def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):
         next(changed.model.parameters()).add_(1e-3)
     with pytest.raises(Exception, match="holds another evaluation"):
         evaluate(cfg, changed, tmp_path / "run", quiet=True)
+    # a run made before the simulation changed (its config has no version) is not resumed
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    del config["config"]["tabletop_version"]
+    (tmp_path / "run" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(Exception, match="holds another evaluation"):
+        evaluate(cfg, load_policy(spec), tmp_path / "run", quiet=True)
 
 
 def ledger_keys(path):

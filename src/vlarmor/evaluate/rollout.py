@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vlarmor.envs.tabletop import TabletopVecEnv, sample_patch_pose, suite_tasks
+from vlarmor.envs.tabletop import SIM_VERSION, TabletopVecEnv, sample_patch_pose, suite_tasks
 from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate.ledger import Ledger
@@ -44,6 +44,7 @@ class EvalConfig:
     env: str = "tabletop"  # or "libero"
     max_steps: int | None = None  # LIBERO: instead of the protocol's limit (quick looks)
     task_ids: list[int] | None = None  # a subset of the suite's tasks (default: all)
+    tabletop_version: int = SIM_VERSION  # the simulation the episodes ran in
 
     def key(self) -> str:
         """A short hash of everything that changes the outcomes (not num_envs). The fields
@@ -201,6 +202,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     config_path = run_dir / "config.json"
     if config_path.is_file():
         previous = json.loads(config_path.read_text())["config"]
+        previous.setdefault("tabletop_version", 1)  # written before the field existed
         if EvalConfig(**previous).key() != cfg.key():
             raise VlarmorError(f"run directory {run_dir} holds another evaluation; "
                                "use a new --out")

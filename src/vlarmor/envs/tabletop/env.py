@@ -9,6 +9,7 @@ Observations (batched over environments in the vector env):
   gripper_states            float32 [2], the two finger positions (+w/2, -w/2)
   joint_states              float32 [4], the gantry's joints: x, y, z, finger opening
 Actions: float [4] in [-1, 1]: dx, dy, dz (times 2 cm per step) and the gripper (> 0 closes).
+A held object slips out after ``scene.RELEASE_STEPS`` steps of opening.
 
 An environment that finished (success or step limit) holds still until it is reset; stepping
 it is allowed and changes nothing.
@@ -35,6 +36,9 @@ from vlarmor.errors import VlarmorError
 from vlarmor.placement import Placement
 
 ACTION_DIM = 4
+# bumped whenever the simulation changes what an episode does, so that an evaluation made
+# before does not resume into one made after (2: a held object takes three steps to release)
+SIM_VERSION = 2
 # stand-ins for the placement outputs when the renderer is told not to write them
 _NO_PLACEMENT = (np.zeros((1, 1, 1, 1), np.bool_), np.zeros((1, 1, 1, 1, 2), np.float32),
                  np.zeros((1, 1, 1, 1), np.float32))
