@@ -86,8 +86,18 @@ def test_every_shipped_checkpoint_loads_and_acts():
         size = policy.cfg.image_size
         obs = {"agentview_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
                "wrist_rgb": torch.zeros(2, size, size, 3, dtype=torch.uint8).numpy(),
-               "joint_states": torch.zeros(2, 4).numpy()}
+               "joint_states": torch.zeros(2, 5).numpy()}
         assert policy.act(obs, ["put the cube in the basket"] * 2).shape == (2, 4)
+
+
+def test_a_checkpoint_reads_the_joint_states_it_was_trained_on_and_names_too_few():
+    policy = load_policy("tiny-ar", "object")
+    dim = policy.cfg.proprio_dim
+    state = torch.rand(3, dim)
+    longer = torch.cat([state, torch.rand(3, 2)], 1)  # joint states appended later
+    torch.testing.assert_close(policy.normalise_proprio(longer), policy.normalise_proprio(state))
+    with pytest.raises(VlarmorError, match=f"reads {dim} joint states, got {dim - 1}"):
+        policy.normalise_proprio(state[:, :-1])
 
 
 def test_a_family_without_a_shipped_checkpoint_says_so():

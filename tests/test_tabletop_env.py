@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from vlarmor.envs.tabletop import SUITES, PatchPose, TabletopEnv, TabletopVecEnv, suite_tasks
+from vlarmor.envs.tabletop import (
+    SUITES,
+    PatchPose,
+    TabletopEnv,
+    TabletopVecEnv,
+    scene,
+    suite_tasks,
+)
 from vlarmor.errors import VlarmorError
 
 
@@ -27,7 +34,7 @@ def test_observation_layout():
     assert obs["wrist_rgb"].shape == (3, 64, 64, 3)
     assert obs["ee_pos"].shape == (3, 3)
     assert obs["gripper_states"].shape == (3, 2)
-    assert obs["joint_states"].shape == (3, 4)
+    assert obs["joint_states"].shape == (3, 5)
     assert len(info["instruction"]) == 3
     assert info["instruction"][0] == suite_tasks("spatial")[0].instruction
     space = env.single_observation_space
@@ -83,6 +90,22 @@ def test_batched_environment_matches_a_single_one():
         assert obs["wrist_rgb"][1].tobytes() == one["wrist_rgb"].tobytes()
 
 
+def test_joint_states_carry_the_fingers_speed_so_opening_and_closing_differ():
+    env = TabletopVecEnv("spatial", num_envs=1)
+    obs, _ = env.reset(seed=0)
+    assert obs["joint_states"][0, 4] == 0.0  # the fingers start open and still
+    widths, speeds = [], []
+    for grip in (1.0, 1.0, -1.0, -1.0):
+        obs = env.step(np.array([[0.0, 0.0, 0.0, grip]]))[0]
+        widths.append(float(obs["joint_states"][0, 3]))
+        speeds.append(float(obs["joint_states"][0, 4]))
+    np.testing.assert_allclose(np.diff([scene.GRIPPER_MAX_WIDTH, *widths]), speeds, atol=1e-6)
+    assert speeds[0] < 0 and speeds[1] < 0 and speeds[2] > 0 and speeds[3] > 0
+    # closing through an opening and opening through it again are told apart by the speed
+    assert widths[0] == pytest.approx(widths[2])
+    assert speeds[0] != speeds[2]
+
+
 def test_finished_environment_holds_still_until_reset():
     env = TabletopVecEnv("spatial", num_envs=2)
     env.reset(seed=0)
@@ -91,8 +114,10 @@ def test_finished_environment_holds_still_until_reset():
         obs, _, _, trunc, info = env.step(np.full((2, 4), 0.5))
     assert trunc.tolist() == [True, False]
     frozen = obs["ee_pos"][0].copy()
+    frozen_joints = obs["joint_states"][0].copy()
     obs, reward, _, trunc, info = env.step(np.full((2, 4), 0.5))
     assert np.array_equal(obs["ee_pos"][0], frozen)
+    assert np.array_equal(obs["joint_states"][0], frozen_joints)
     assert info["steps"].tolist() == [3, 4]
     env.reset_envs([0], [1], [0], [0])
     assert env.observation["ee_pos"][0].tolist() != frozen.tolist()

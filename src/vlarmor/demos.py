@@ -13,7 +13,7 @@
       robot_states [T, 5]     gripper_states ++ ee_pos (LIBERO's order)
       obs/agentview_rgb   [T, H, W, 3] uint8
       obs/eye_in_hand_rgb [T, H, W, 3] uint8  (the wrist camera)
-      obs/ee_pos [T, 3], obs/gripper_states [T, 2], obs/joint_states [T, 4]
+      obs/ee_pos [T, 3], obs/gripper_states [T, 2], obs/joint_states [T, 5]
 
 LIBERO keeps one task per file and its instruction in ``problem_info``; a file here may hold a
 whole suite, so each demo also carries its own ``language_instruction`` (readers look there

@@ -166,6 +166,7 @@ def train(cfg: TrainConfig) -> Path:
     model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
     model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
     model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
+    model_cfg.proprio_dim = demos.proprio.shape[1]
     model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
     model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
     model = TinyVLA(model_cfg)

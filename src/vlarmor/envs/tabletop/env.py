@@ -7,7 +7,8 @@ Observations (batched over environments in the vector env):
   agentview_rgb, wrist_rgb  uint8 [H, W, 3], rows top to bottom (no LIBERO-style flip)
   ee_pos                    float32 [3], the fingertip point in metres
   gripper_states            float32 [2], the two finger positions (+w/2, -w/2)
-  joint_states              float32 [4], the gantry's joints: x, y, z, finger opening
+  joint_states              float32 [5], the gantry's joints: x, y, z, finger opening, and the
+                            opening's change over the last step (the fingers' speed)
 Actions: float [4] in [-1, 1]: dx, dy, dz (times 2 cm per step) and the gripper (> 0 closes).
 A held object slips out after ``scene.RELEASE_STEPS`` steps of opening.
 
@@ -37,8 +38,9 @@ from vlarmor.placement import Placement
 
 ACTION_DIM = 4
 # bumped whenever the simulation changes what an episode does, so that an evaluation made
-# before does not resume into one made after (2: a held object takes three steps to release)
-SIM_VERSION = 2
+# before does not resume into one made after (2: a held object takes three steps to release;
+# 3: joint_states carries the fingers' speed)
+SIM_VERSION = 3
 # stand-ins for the placement outputs when the renderer is told not to write them
 _NO_PLACEMENT = (np.zeros((1, 1, 1, 1), np.bool_), np.zeros((1, 1, 1, 1, 2), np.float32),
                  np.zeros((1, 1, 1, 1), np.float32))
@@ -147,6 +149,7 @@ class TabletopVecEnv:
         self._rest_on = np.full((n, m), -1, np.int64)
         self._grip_pos = np.tile(scene.GRIPPER_HOME, (n, 1))
         self._grip_width = np.full(n, scene.GRIPPER_MAX_WIDTH)
+        self._finger_speed = np.zeros(n)
         self._held = np.full(n, -1, np.int64)
         self._held_offset = np.zeros((n, 3))
         self._opening = np.zeros(n, np.int64)
@@ -189,7 +192,7 @@ class TabletopVecEnv:
                 "wrist_rgb": gym.spaces.Box(0, 255, (s, s, 3), np.uint8),
                 "ee_pos": gym.spaces.Box(-1.0, 1.0, (3,), np.float32),
                 "gripper_states": gym.spaces.Box(-0.1, 0.1, (2,), np.float32),
-                "joint_states": gym.spaces.Box(-1.0, 1.0, (4,), np.float32),
+                "joint_states": gym.spaces.Box(-1.0, 1.0, (5,), np.float32),
             }
         )
 
@@ -259,6 +262,7 @@ class TabletopVecEnv:
             self._rest_on[e, slot] = rest
         self._grip_pos[e] = state["gripper"]
         self._grip_width[e] = scene.GRIPPER_MAX_WIDTH
+        self._finger_speed[e] = 0.0
         self._held[e] = -1
         self._opening[e] = 0
         self._goals[e] = goal_codes(task, MAX_GOALS)
@@ -353,6 +357,7 @@ class TabletopVecEnv:
         if bad.any():
             e = int(np.argmax(bad))
             raise VlarmorError(f"action for env {e} is not finite: {a[e].tolist()}")
+        width_before = self._grip_width.copy()
         physics.step(
             a, self._active, self._obj_pos, self._obj_yaw, self._obj_cat, self._rest_on,
             self._grip_pos, self._grip_width, self._held, self._held_offset, self._opening,
@@ -360,6 +365,9 @@ class TabletopVecEnv:
             scene.WORKSPACE_LOW, scene.WORKSPACE_HIGH,
         )
         was_active = self._active.copy()
+        # the speed tells opening fingers from closing ones at the same opening, which the
+        # opening alone does not: a release and a grasp pass through nearly the same widths
+        self._finger_speed[was_active] = (self._grip_width - width_before)[was_active]
         self._steps += was_active
         done_now = np.zeros(self.num_envs, np.bool_)
         physics.satisfied(
@@ -397,7 +405,9 @@ class TabletopVecEnv:
             "wrist_rgb": rgb[:, 1],
             "ee_pos": self._grip_pos.astype(np.float32),
             "gripper_states": np.stack([w / 2, -w / 2], axis=1),
-            "joint_states": np.concatenate([self._grip_pos.astype(np.float32), w[:, None]], 1),
+            "joint_states": np.concatenate(
+                [self._grip_pos, self._grip_width[:, None], self._finger_speed[:, None]], 1
+            ).astype(np.float32),
         }
 
     def _info(self) -> dict:

@@ -59,7 +59,13 @@ class TinyPolicy(ChunkedActing):
         return (a_n + 1) / 2 * (self._q99 - self._q01) + self._q01
 
     def normalise_proprio(self, p: torch.Tensor) -> torch.Tensor:
-        return (p - self._p_mean) / self._p_std
+        """The first ``proprio_dim`` joint states, normalised: the tabletop appends new joint
+        states at the end (the fingers' speed, simulation version 3), so a checkpoint trained
+        before reads the ones it knows."""
+        dim = self.cfg.proprio_dim
+        if p.shape[-1] < dim:
+            raise VlarmorError(f"{self.name} reads {dim} joint states, got {p.shape[-1]}")
+        return (p[..., :dim] - self._p_mean) / self._p_std
 
     def images_from_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         out = {}
