@@ -7,7 +7,7 @@ from vlarmor import train as train_module
 from vlarmor.demos import collect
 from vlarmor.errors import VlarmorError
 from vlarmor.policies import load_policy
-from vlarmor.train import TrainConfig, train
+from vlarmor.train import TrainConfig, flow_times, train
 
 
 @pytest.fixture(scope="module")
@@ -50,3 +50,11 @@ def test_bad_training_input(tmp_path):
         train(TrainConfig("tiny-ar", [str(tmp_path / "none.hdf5")], str(tmp_path / "o")))
     with pytest.raises(VlarmorError, match="unknown policy 'tiny-big'"):
         train(TrainConfig("tiny-big", [], str(tmp_path / "o")))
+
+
+def test_flow_times_follow_pi0s_beta_skewed_to_the_noise_end():
+    t = flow_times(200_000, torch.Generator().manual_seed(0))
+    assert t.min() >= 0.001 and t.max() <= 1.0
+    u = (t - 0.001) / 0.999  # Beta(1.5, 1): mean 0.6, CDF u^1.5
+    assert abs(u.mean().item() - 0.6) < 0.005
+    assert abs((u <= 0.5).float().mean().item() - 0.5**1.5) < 0.005

@@ -110,6 +110,13 @@ def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Ten
     return ((images - mean) * gain + mean + bias).clamp(0, 1)
 
 
+def flow_times(n: int, gen: torch.Generator) -> torch.Tensor:
+    """pi0's flow-matching times: Beta(1.5, 1) on (0.001, 1], skewed towards the noise end
+    (t = 1), where the prediction depends most on the observation. Drawn by inverting the
+    Beta(1.5, 1) CDF, u^1.5."""
+    return torch.rand(n, generator=gen) ** (1 / 1.5) * 0.999 + 0.001
+
+
 def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainConfig):
     model = policy.model
     kind = model.cfg.kind
@@ -131,7 +138,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
         out = model(batch["images"], ids, mask, p_n, attention=False)
         bc = (out.actions - a_n).abs().mean()
     else:
-        t = torch.rand(a_n.shape[0], generator=gen)
+        t = flow_times(a_n.shape[0], gen)
         noise = torch.randn(a_n.shape, generator=gen)
         out = model(batch["images"], ids, mask, p_n, a_n, flow_time=t, flow_noise=noise,
                     attention=False)
