@@ -42,7 +42,7 @@ def checkpoints(tmp_path_factory):
     root = tmp_path_factory.mktemp("openvla")
     out = {}
     for kind in KINDS:
-        policy = random_policy(kind, "tiny", _words(), seed=0, action_dim=4, proprio_dim=4)
+        policy = random_policy(kind, "tiny", _words(), seed=0, action_dim=4, proprio_dim=5)
         policy.save(root / kind)
         out[kind] = root / kind
     return out
@@ -59,7 +59,7 @@ def _inputs(policy, b=2, grad=False):
     gen = torch.Generator().manual_seed(1)
     images = {c: torch.rand(b, 3, 64, 64, generator=gen).requires_grad_(grad)
               for c in policy.cameras}
-    proprio = torch.rand(b, 4, generator=gen) * 2 - 1
+    proprio = torch.rand(b, 5, generator=gen) * 2 - 1
     actions = torch.cat([torch.rand(b, 1, 3, generator=gen) * 2 - 1,
                          torch.tensor([[[1.0]], [[-1.0]]])[:b]], dim=-1)
     return images, INSTRUCTIONS[:b], proprio, actions
@@ -211,7 +211,7 @@ def test_closed_loop_actions_and_chunks(kind, checkpoints):
     rng = np.random.default_rng(0)
     obs = {"agentview_rgb": rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8),
            "wrist_rgb": rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8),
-           "joint_states": rng.uniform(-1, 1, (2, 4)).astype(np.float32)}
+           "joint_states": rng.uniform(-1, 1, (2, 5)).astype(np.float32)}
     chunk = policy.predict(obs, INSTRUCTIONS)
     assert chunk.shape == ((2, 1, 4) if kind == "openvla" else (2, 8, 4))
     assert set(np.unique(chunk[..., -1])) <= {-1.0, 1.0}
@@ -320,3 +320,9 @@ def test_bfloat16_probe_runs_and_keeps_its_dtype(checkpoints):
 def test_tiny_policies_refuse_openvla_options():
     with pytest.raises(VlarmorError, match="float32 without gradient checkpointing"):
         load_policy("tiny-ar", "goal", dtype="bfloat16")
+
+
+def test_oft_names_a_joint_state_of_the_wrong_length(checkpoints):
+    policy = load_openvla(checkpoints["openvla-oft"], "openvla-oft")
+    with pytest.raises(VlarmorError, match="reads 5 joint states, got 4"):
+        policy.normalise_proprio(torch.zeros(2, 4))

@@ -354,6 +354,9 @@ class OpenVLAPolicy(ChunkedActing):
             raise VlarmorError(f"{self.name}: the checkpoint's statistics for "
                                f"{self.unnorm_key!r} have no proprio entry")
         q01, q99, mask = self._p
+        if p.shape[-1] != q01.shape[0]:
+            raise VlarmorError(f"{self.name} reads {q01.shape[0]} joint states, got "
+                               f"{p.shape[-1]}")
         norm = (2 * (p.float() - q01) / (q99 - q01 + 1e-8) - 1).clamp(-1, 1)
         return torch.where(mask, norm, p.float())
 
