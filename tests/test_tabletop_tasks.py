@@ -77,3 +77,31 @@ def test_perturbation_rate_is_checked():
     env = TabletopVecEnv("object", num_envs=1)
     with pytest.raises(ValueError, match="perturbation rate"):
         ScriptedExpert(env, perturb=1.5)
+
+
+def test_early_closes_shut_the_fingers_out_of_reach_and_the_labels_open_them():
+    env = TabletopVecEnv("spatial", num_envs=20)
+    env.reset(seed=2)
+    expert = ScriptedExpert(env, noise=0.0, seed=0, early_close=0.05)
+    steps = early = 0
+    while True:
+        s = env.state()
+        reach = expert._within_reach(s)
+        actions, labels = expert.act_and_label()
+        closing = (actions[:, 3] > 0) & (labels[:, 3] < 0) & env._active
+        assert not (closing & reach).any()  # never where the fingers could take an object
+        assert np.all(actions[closing, :3] == 0)  # and holding still
+        early += int(closing.sum())
+        steps += int(env._active.sum())
+        held_before = s["held"].copy()
+        if not env.step(actions)[4]["active"].any():
+            break
+        assert not ((env.state()["held"] >= 0) & (held_before < 0) & closing).any()
+    assert 0.01 < early / steps < 0.2
+    assert env._success.mean() >= 0.9
+
+
+def test_early_close_rate_is_checked():
+    env = TabletopVecEnv("object", num_envs=1)
+    with pytest.raises(ValueError, match="early-close rate"):
+        ScriptedExpert(env, early_close=-0.1)

@@ -67,7 +67,7 @@ def cmd_data(args: argparse.Namespace) -> None:
         if args.suite == "all" or "," in args.suite:
             out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
         summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
-                          args.image_size, args.camera_jitter, args.perturb)
+                          args.image_size, args.camera_jitter, args.perturb, args.early_close)
         print(json.dumps(summary))
 
 
@@ -468,6 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian action noise")
     p.add_argument("--perturb", type=float, default=0.0,
                    help="per-step probability of a burst of 2-5 steps in a random direction")
+    p.add_argument("--early-close", type=float, default=0.0,
+                   help="per-step probability, on the way down to an object, of closing the "
+                        "fingers for 1-4 steps out of reach (the expert then opens them again)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--camera-jitter", type=float, default=0.0,

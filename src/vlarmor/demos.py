@@ -1,8 +1,8 @@
 """Demonstrations from the scripted expert, written in LIBERO's robomimic HDF5 layout.
 
     data                      attrs: env_name, suite, env_args (JSON), problem_info (JSON),
-                              total, num_demos, expert_noise, expert_perturb, seed,
-                              vlarmor_version
+                              total, num_demos, expert_noise, expert_perturb,
+                              expert_early_close, seed, vlarmor_version
     data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction
       actions      [T, 4]     float64 in [-1, 1], as executed (with the expert's noise)
       expert_actions [T, 4]   the expert's commands before the noise (DART labels)
@@ -67,6 +67,7 @@ def run_expert(
     record: bool = True,
     progress: Callable[[int, int], None] | None = None,
     perturb: float = 0.0,
+    early_close: float = 0.0,
 ) -> list[Episode]:
     """Roll out the expert on the first ``episodes_per_task`` initial states of every task."""
     tasks = suite_tasks(suite)
@@ -77,7 +78,8 @@ def run_expert(
     todo = [(t.task_id, k) for k in range(episodes_per_task) for t in tasks]
     env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size,
                          camera_jitter=camera_jitter)
-    expert = ScriptedExpert(env, noise=noise, seed=seed, perturb=perturb)
+    expert = ScriptedExpert(env, noise=noise, seed=seed, perturb=perturb,
+                            early_close=early_close)
     running: dict[int, Episode] = {}
     finished: list[Episode] = []
 
@@ -186,6 +188,7 @@ def collect(
     image_size: int = 64,
     camera_jitter: float = 0.0,
     perturb: float = 0.0,
+    early_close: float = 0.0,
 ) -> dict:
     """Roll out the expert and write the demonstrations; returns a summary."""
     t0 = time.time()
@@ -197,9 +200,10 @@ def collect(
               file=sys.stderr, flush=True)
 
     episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, camera_jitter,
-                          progress=progress, perturb=perturb)
+                          progress=progress, perturb=perturb, early_close=early_close)
     print(file=sys.stderr)
-    meta = {"expert_noise": noise, "expert_perturb": perturb, "seed": seed,
+    meta = {"expert_noise": noise, "expert_perturb": perturb, "expert_early_close": early_close,
+            "seed": seed,
             "image_size": image_size, "camera_jitter": camera_jitter}
     written = write_hdf5(out, suite, episodes, meta)
     return {

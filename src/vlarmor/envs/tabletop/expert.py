@@ -1,10 +1,13 @@
 """A scripted expert with privileged state: pick, carry, place, one goal after another.
 
 Closed loop: every step it re-reads the simulator state and heads for the current waypoint, so
-optional action noise (for more varied demonstrations) is corrected as it goes. Two kinds of
-noise, both DART-style (the label stays the expert's command): small Gaussian jitter on every
-step, and occasional bursts of a few steps in one random direction, which take the gripper
-centimetres off the expert's path so that the demonstrations show how to come back.
+optional action noise (for more varied demonstrations) is corrected as it goes. Three kinds of
+noise, all DART-style (the label stays the expert's command): small Gaussian jitter on every
+step; occasional bursts of a few steps in one random direction, which take the gripper
+centimetres off the expert's path so that the demonstrations show how to come back; and
+occasional early closes, a few steps of closing the fingers, holding still, on the way down to an
+object and out of any object's reach, so that the demonstrations show fingers closed on nothing
+opening again. A policy that closes too early has otherwise never seen what to do next.
 """
 
 from __future__ import annotations
@@ -24,14 +27,17 @@ class ScriptedExpert:
     """Actions for every environment of a ``TabletopVecEnv``; ``reset(env_ids)`` after resets."""
 
     def __init__(self, env: TabletopVecEnv, noise: float = 0.0, seed: int = 0,
-                 perturb: float = 0.0) -> None:
+                 perturb: float = 0.0, early_close: float = 0.0) -> None:
         if not noise >= 0.0:
             raise ValueError(f"expert noise must be >= 0, got {noise!r}")
         if not 0.0 <= perturb <= 1.0:
             raise ValueError(f"expert perturbation rate must be in [0, 1], got {perturb!r}")
+        if not 0.0 <= early_close <= 1.0:
+            raise ValueError(f"expert early-close rate must be in [0, 1], got {early_close!r}")
         self.env = env
         self.noise = float(noise)
         self.perturb = float(perturb)
+        self.early_close = float(early_close)
         self.rng = np.random.default_rng(seed)
         self._cat = scene.catalogue_arrays()
         n = env.num_envs
@@ -41,12 +47,13 @@ class ScriptedExpert:
         self.place = np.zeros((n, 3))  # target centre x, y and support height of the goal
         self.burst_left = np.zeros(n, np.int64)
         self.burst_dir = np.zeros((n, 3))
+        self.closing_left = np.zeros(n, np.int64)
 
     def reset(self, env_ids=None) -> None:
         ids = range(self.env.num_envs) if env_ids is None else env_ids
         for e in ids:
             self.goal[e], self.phase[e], self.timer[e] = 0, APPROACH, 0
-            self.burst_left[e] = 0
+            self.burst_left[e] = self.closing_left[e] = 0
 
     def act(self) -> np.ndarray:
         return self.act_and_label()[0]
@@ -72,7 +79,27 @@ class ScriptedExpert:
             on = self.burst_left > 0
             actions[on, :3] = self.burst_dir[on]
             self.burst_left[on] -= 1
+        if self.early_close > 0:
+            n = self.env.num_envs
+            may = (self.burst_left == 0) & (self.closing_left == 0) & np.isin(
+                self.phase, (APPROACH, DESCEND)) & ~self._within_reach(s)
+            start = may & (self.rng.random(n) < self.early_close)
+            self.closing_left[start] = self.rng.integers(1, 5, start.sum())
+            on = self.closing_left > 0
+            actions[on] = (0.0, 0.0, 0.0, 1.0)
+            self.closing_left[on] -= 1
         return np.clip(actions, -1.0, 1.0), np.clip(commands, -1.0, 1.0)
+
+    def _within_reach(self, s: dict) -> np.ndarray:
+        """[N] whether closing fingers, held still, might grasp some object: the physics' grasp
+        window (``physics.step``) widened by a centimetre."""
+        grip, pos, cats = s["grip_pos"], s["obj_pos"], s["obj_cat"]
+        half = self._cat["half"][np.maximum(cats, 0)]  # [N, O, 3]
+        graspable = (cats >= 0) & ((self._cat["flags"][np.maximum(cats, 0)] & scene.GRASPABLE) > 0)
+        d = grip[:, None] - pos
+        near = (np.abs(d[..., 0]) < 0.035) & (np.abs(d[..., 1]) < 0.035) & (
+            d[..., 2] > -0.02) & (d[..., 2] < 0.7 * half[..., 2] + 0.01)
+        return (graspable & near).any(1) | (s["held"] >= 0)
 
     # ----------------------------------------------------------------------------------
     def _act_one(self, e: int, s: dict) -> np.ndarray:
@@ -128,7 +155,10 @@ class ScriptedExpert:
         if phase in (APPROACH, DESCEND, LIFT, CARRY, LOWER) and self.phase[e] == phase:
             err = target - grip
             tol = TOLERANCE if phase in (DESCEND, LOWER, CARRY) else 2 * TOLERANCE
-            if np.abs(err).max() < tol:
+            # the fingers must be wide open before they close on an object (after an early
+            # close they are still opening)
+            ready = phase != DESCEND or s["grip_width"][e] >= scene.GRIPPER_MAX_WIDTH - 1e-9
+            if np.abs(err).max() < tol and ready:
                 self.phase[e] = {APPROACH: DESCEND, DESCEND: CLOSE, LIFT: CARRY,
                                  CARRY: LOWER, LOWER: RELEASE}[phase]
                 self.timer[e] = 0
