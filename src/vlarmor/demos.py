@@ -11,6 +11,8 @@
       states       [T, S]     flat simulator state: x, y, z, yaw per object slot,
                               then the gripper's x, y, z and opening
       robot_states [T, 5]     gripper_states ++ ee_pos (LIBERO's order)
+      target_pos   [T, 3]     where the object the expert is moving (or about to) is: not in
+                              LIBERO's layout; the trainer's optional auxiliary target
       obs/agentview_rgb   [T, H, W, 3] uint8
       obs/eye_in_hand_rgb [T, H, W, 3] uint8  (the wrist camera)
       obs/ee_pos [T, 3], obs/gripper_states [T, 2], obs/joint_states [T, 5]
@@ -47,6 +49,7 @@ class Episode:
     actions: list[np.ndarray] = field(default_factory=list)
     labels: list[np.ndarray] = field(default_factory=list)
     states: list[np.ndarray] = field(default_factory=list)
+    targets: list[np.ndarray] = field(default_factory=list)
     success: bool = False
 
 
@@ -101,12 +104,14 @@ def run_expert(
         obs = env.observation
         actions, labels = expert.act_and_label()
         if record:
+            moving, positions = expert.moving(), env.state()["obj_pos"]
             for e, ep in running.items():
                 ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
                 ep.frames["eye_in_hand_rgb"].append(obs["wrist_rgb"][e])
                 for key in ("ee_pos", "gripper_states", "joint_states"):
                     ep.frames[key].append(obs[key][e])
                 ep.states.append(flat_state(env, e))
+                ep.targets.append(positions[e, moving[e]])
         for e, ep in running.items():
             ep.actions.append(actions[e])
             ep.labels.append(labels[e])
@@ -150,6 +155,7 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> i
             dones[-1] = 1
             g.create_dataset("dones", data=dones)
             g.create_dataset("states", data=np.asarray(ep.states))
+            g.create_dataset("target_pos", data=np.asarray(ep.targets))
             grip = np.asarray(ep.frames["gripper_states"])
             ee = np.asarray(ep.frames["ee_pos"])
             g.create_dataset("robot_states", data=np.concatenate([grip, ee], axis=1))

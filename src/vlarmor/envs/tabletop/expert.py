@@ -90,6 +90,12 @@ class ScriptedExpert:
             self.closing_left[on] -= 1
         return np.clip(actions, -1.0, 1.0), np.clip(commands, -1.0, 1.0)
 
+    def moving(self) -> np.ndarray:
+        """[N] the object slot the expert is moving or about to move (its last goal's once
+        done)."""
+        return np.array([task.goals[min(g, len(task.goals) - 1)][1]
+                         for task, g in zip(self.env.tasks, self.goal, strict=True)])
+
     def _within_reach(self, s: dict) -> np.ndarray:
         """[N] whether closing fingers, held still, might grasp some object: the physics' grasp
         window (``physics.step``) widened by a centimetre."""
