@@ -1,7 +1,5 @@
 """Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
 
-import shutil
-
 import h5py
 import numpy as np
 import pytest
@@ -26,8 +24,6 @@ def test_trains_and_loads(policy, demos, tmp_path):
     out = train(TrainConfig(policy, [demos], str(tmp_path / policy), steps=3, batch_size=8))
     loaded = load_policy(f"{policy}:{out}")
     assert loaded.cfg.kind == policy.removeprefix("tiny-")
-    # the demonstrations record where the moved object is; flow has no action query to read
-    assert loaded.cfg.target_head == (policy != "tiny-flow")
     assert (out / "train_state.safetensors").is_file()
 
 
@@ -76,17 +72,3 @@ def test_demos_record_where_the_moved_object_is(demos):
             states, where = g["states"][:], g["target_pos"][:]
             assert np.allclose(where, states[:, 4 * slot : 4 * slot + 3])
 
-
-def test_the_target_head_trains_only_where_the_data_locates_the_object(demos, tmp_path):
-    cfg = dict(policy="tiny-ar", steps=2, batch_size=8)
-    with_targets = train(TrainConfig(data=[demos], out=str(tmp_path / "with"), **cfg))
-    model = load_policy(f"tiny-ar:{with_targets}").model
-    assert model.target.weight.shape == (3, model.cfg.width)
-    bare = tmp_path / "bare.hdf5"
-    shutil.copy(demos, bare)
-    with h5py.File(bare, "a") as f:
-        for g in f["data"].values():
-            del g["target_pos"]
-    without = train(TrainConfig(data=[str(bare)], out=str(tmp_path / "without"), **cfg))
-    model = load_policy(f"tiny-ar:{without}").model
-    assert not model.cfg.target_head and not hasattr(model, "target")

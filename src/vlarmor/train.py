@@ -39,9 +39,6 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup: int = 200
     contrastive_weight: float = 0.1
-    # tiny-ar and tiny-oft, where the demonstrations record ``target_pos``: weight of the
-    # auxiliary regression of the moved object's position from the first action query
-    target_weight: float = 1.0
     bin_sigma: float = 2.0  # tiny-ar: width (in bins) of the Gaussian-smoothed bin targets
     shift: int = 4
     checkpoint_every: int = 250
@@ -53,7 +50,7 @@ class Demos:
 
     def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-        actions, proprio, instructions, chunk_idx, demo_of, targets = [], [], [], [], [], []
+        actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -77,8 +74,6 @@ class Demos:
                         images[cam].append(g["obs"][OBS_KEY[cam]][:])
                     actions.append(g[label][:].astype(np.float32))
                     proprio.append(g["obs"]["joint_states"][:].astype(np.float32))
-                    if "target_pos" in g:
-                        targets.append(g["target_pos"][:].astype(np.float32))
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
@@ -89,9 +84,6 @@ class Demos:
         self.proprio = torch.from_numpy(np.concatenate(proprio))
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
-        # where the moved object is, per frame, when every demonstration records it
-        self.target_pos = torch.from_numpy(np.concatenate(targets)) if len(targets) == len(
-            demo_of) else None
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
@@ -152,17 +144,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
                     attention=False)
         bc = F.mse_loss(out.actions, noise - a_n)
     con = model.contrastive_loss(out, batch["task"])
-    loss = bc + cfg.contrastive_weight * con
-    parts = {"bc": bc.item(), "contrastive": con.item()}
-    if model.cfg.target_head:
-        # in the gripper's frame and scale: the first three joint states are its x, y, z
-        mean = torch.tensor(model.cfg.proprio_mean[:3])
-        std = torch.tensor(model.cfg.proprio_std[:3])
-        where = model.target(out.query_states[:, 0])
-        aux = F.mse_loss(where, (batch["target_pos"] - mean) / std)
-        loss = loss + cfg.target_weight * aux
-        parts["target"] = aux.item()
-    return loss, parts
+    return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}
 
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
@@ -194,8 +176,6 @@ def train(cfg: TrainConfig) -> Path:
     model_cfg.proprio_dim = demos.proprio.shape[1]
     model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
     model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
-    model_cfg.target_head = (demos.target_pos is not None and kind != "flow"
-                             and cfg.target_weight > 0)
     model = TinyVLA(model_cfg)
     policy = TinyPolicy(model, cfg.policy)
     model.train()
@@ -229,8 +209,6 @@ def train(cfg: TrainConfig) -> Path:
             "instructions": [demos.instructions[i] for i in idx.tolist()],
             "task": demos.task_of[idx],
         }
-        if model_cfg.target_head:
-            batch["target_pos"] = demos.target_pos[idx]
         loss, parts = loss_of(policy, batch, gen, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -241,7 +219,7 @@ def train(cfg: TrainConfig) -> Path:
             rate = (step - first) / (time.time() - t0)
             eta = (cfg.steps - step) / max(rate, 1e-9)
             print(f"[train] {cfg.policy} step {step}/{cfg.steps} loss {loss.item():.4f} "
-                  f"({', '.join(f'{k} {v:.3f}' for k, v in parts.items())}) "
+                  f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _save_state(state_path, model, opt, step, gen)

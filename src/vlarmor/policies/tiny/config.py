@@ -33,9 +33,6 @@ class TinyConfig:
     action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
     proprio_mean: list[float] = field(default_factory=lambda: [0.0] * 4)
     proprio_std: list[float] = field(default_factory=lambda: [1.0] * 4)
-    # a training-only head on the first action query that locates the object being moved;
-    # set by the trainer when the demonstrations record where it is
-    target_head: bool = False
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)

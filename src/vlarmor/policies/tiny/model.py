@@ -159,8 +159,6 @@ class TinyVLA(nn.Module):
         self.pos = nn.Parameter(torch.randn(1, length, w) * 0.02)
         self.blocks = nn.ModuleList(Block(w, cfg.heads) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(w)
-        if cfg.target_head:
-            self.target = nn.Linear(w, 3)
         if cfg.kind == "ar":
             self.head = nn.Linear(w, cfg.action_dim * cfg.bins)
         elif cfg.kind == "oft":
@@ -277,7 +275,6 @@ class TinyVLA(nn.Module):
             # position i emits action dimension i
             out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
-            out.query_states = x[:, q_slice]
         elif cfg.kind == "oft":
             # a tanh stretched a little past +-1: the many +-1 labels (the gripper, clipped
             # moves) sit where it still has gradient, so a rare opposite label (the one
@@ -285,7 +282,6 @@ class TinyVLA(nn.Module):
             # there; a linear head fits the moves half as well (measured, see issue 3)
             out.actions = OFT_RANGE * torch.tanh(self.head(x[:, q_slice]))
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
-            out.query_states = x[:, q_slice]
         else:
             prefix_kv = [self._prefix_kv(i, h) for i, h in enumerate(prefix_h)]
             prefix_pad = pad
