@@ -9,7 +9,7 @@ import platform
 import sys
 from pathlib import Path
 
-from vlarmor.runinfo import git_output
+from vlarmor.runinfo import git_output, sgemm_gflops
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -36,6 +36,8 @@ def machine() -> dict:
             info["gpu"] = torch.cuda.get_device_name(0)
     except ImportError:
         pass
+    # measured when the result is written, after the benchmark's own work
+    info["sgemm_gflops"] = sgemm_gflops()
     return info
 
 

@@ -33,12 +33,13 @@ def main() -> None:
     fr: dict[str, dict[str, float]] = {}
     fr_std: dict[str, dict[str, float]] = {}
     train_minutes: dict[str, dict[str, float]] = {}
+    train_gflops: dict[str, dict[str, float | None]] = {}
     eval_minutes: dict[str, dict[str, float]] = {}
     tasks: dict[str, dict[str, dict]] = {}
     missing: dict[str, dict[str, str]] = {}
     for name in args.policies.split(","):
         fr[name], fr_std[name], eval_minutes[name], tasks[name] = {}, {}, {}, {}
-        train_minutes[name] = {}
+        train_minutes[name], train_gflops[name] = {}, {}
         for suite in args.suites.split(","):
             try:
                 policy = load_policy(name, suite)
@@ -48,6 +49,8 @@ def main() -> None:
                 continue
             meta = json.loads((checkpoint_dir(name, suite) / "config.json").read_text())
             train_minutes[name][suite] = meta["training"]["minutes_this_run"]
+            # the machine's speed when it trained, where its record has it
+            train_gflops[name][suite] = meta["training"].get("sgemm_gflops")
             cfg = EvalConfig(name, suite, args.episodes_per_task, seeds,
                              weights_sha256=weights_digest(policy))
             run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
@@ -82,6 +85,7 @@ def main() -> None:
         },
         {
             "per_task_fr": tasks,
+            "train_sgemm_gflops": train_gflops,
             "without_checkpoints": missing,
             "episodes_per_task": args.episodes_per_task,
             "seeds": seeds,

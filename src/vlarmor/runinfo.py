@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import platform
 import subprocess
+import time
 from pathlib import Path
 
 import vlarmor
@@ -23,6 +24,20 @@ def git_output(*args: str) -> str | None:
 
 def git_commit() -> str | None:
     return git_output("rev-parse", "HEAD") or None
+
+
+def sgemm_gflops(seconds: float = 0.5) -> float:
+    """This machine's float32 matrix-multiply rate now, with torch's threads: a reference
+    that says how fast the machine was when a time was measured (cloud cores vary by 2x)."""
+    import torch
+
+    a = torch.randn(512, 512)
+    a @ a  # the first call loads the kernels
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ a
+        n += 1
+    return round(2 * 512**3 * n / (time.perf_counter() - t0) / 1e9, 1)
 
 
 def run_record() -> dict:

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
-from vlarmor.runinfo import run_record
+from vlarmor.runinfo import run_record, sgemm_gflops
 from vlarmor.runstate import load_state, save_state
 
 OBS_KEY = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -209,7 +209,7 @@ def train(cfg: TrainConfig) -> Path:
         print(f"[train] resuming from step {step}", file=sys.stderr)
     run_info = {"train_config": vars(cfg), "frames": len(demos),
                 "instructions": len(demos.unique_instructions),
-                "run": run_record()}
+                "run": run_record(), "sgemm_gflops": sgemm_gflops()}
     (out / "train_config.json").write_text(json.dumps(run_info, indent=2) + "\n")
     t0, first = time.time(), step
     while step < cfg.steps:
