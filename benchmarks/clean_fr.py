@@ -2,6 +2,7 @@
 suite, with the training and evaluation time.
 
     python benchmarks/clean_fr.py [--policies tiny-ar,tiny-oft,tiny-flow] [--suites all]
+        [--update]
 
 Evaluations run in ``runs/benchmarks/clean_fr/`` and resume from their ledgers.
 """
@@ -9,17 +10,60 @@ Evaluations run in ``runs/benchmarks/clean_fr/`` and resume from their ledgers.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
+import os
 import time
 from pathlib import Path
 
-from _record import record
+from _record import RESULTS, record
 
 from vlarmor.envs.tabletop import SUITES
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate import EvalConfig, evaluate
 from vlarmor.evaluate.rollout import weights_digest
 from vlarmor.policies import checkpoint_dir, load_policy
+from vlarmor.runinfo import git_output, sgemm_gflops
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+FIELDS = ("fr", "fr_std", "train_minutes", "eval_minutes_per_suite")
+
+
+def unchanged_since(commit: str, directory: Path) -> bool:
+    """Whether the checkpoint in ``directory`` is as it was at ``commit``."""
+    path = os.path.relpath(directory, REPO)
+    return git_output("diff", "--quiet", commit, "--", path) is not None and not git_output(
+        "status", "--porcelain", "--", path)
+
+
+def kept_rows(policies: list[str], suites: list[str]) -> dict[tuple[str, str], dict]:
+    """The rows of the existing result file that this run does not re-measure, where their
+    checkpoint is unchanged since the commit that measured them."""
+    path = RESULTS / "clean_fr.json"
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())
+    measured = old["details"].get("measured", {})
+    rows = {}
+    for name, by_suite in old["metrics"]["fr"].items():
+        for suite in by_suite:
+            if suite == "average" or (name in policies and suite in suites):
+                continue
+            source = measured.get(name, {}).get(suite) or {
+                "commit": old["commit"], "date": old["date"],
+                "sgemm_gflops": old["machine"].get("sgemm_gflops")}
+            if not unchanged_since(source["commit"], checkpoint_dir(name, suite)):
+                print(f"{name} {suite}: dropped, its checkpoint changed since "
+                      f"{source['commit'][:7]}")
+                continue
+            row = {f: old["metrics"][f][name][suite] for f in FIELDS}
+            row["tasks"] = old["details"]["per_task_fr"][name][suite]
+            row["train_sgemm_gflops"] = old["details"].get("train_sgemm_gflops", {}).get(
+                name, {}).get(suite)
+            rows[name, suite] = {**row, "source": source}
+    return rows
 
 
 def main() -> None:
@@ -28,19 +72,18 @@ def main() -> None:
     parser.add_argument("--suites", default=",".join(SUITES))
     parser.add_argument("--episodes-per-task", type=int, default=50)
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--update", action="store_true",
+                        help="keep the existing file's other rows whose checkpoints are "
+                             "unchanged, each with the commit and date that measured it")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    fr: dict[str, dict[str, float]] = {}
-    fr_std: dict[str, dict[str, float]] = {}
-    train_minutes: dict[str, dict[str, float]] = {}
-    train_gflops: dict[str, dict[str, float | None]] = {}
-    eval_minutes: dict[str, dict[str, float]] = {}
-    tasks: dict[str, dict[str, dict]] = {}
+    policies, suites = args.policies.split(","), args.suites.split(",")
+    rows = kept_rows(policies, suites) if args.update else {}
+    now = {"commit": git_output("rev-parse", "HEAD"),
+           "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
     missing: dict[str, dict[str, str]] = {}
-    for name in args.policies.split(","):
-        fr[name], fr_std[name], eval_minutes[name], tasks[name] = {}, {}, {}, {}
-        train_minutes[name], train_gflops[name] = {}, {}
-        for suite in args.suites.split(","):
+    for name in policies:
+        for suite in suites:
             try:
                 policy = load_policy(name, suite)
             except VlarmorError as exc:  # not trained yet: said in the result, not guessed
@@ -48,9 +91,6 @@ def main() -> None:
                 print(f"{name} {suite}: no checkpoint ({exc})")
                 continue
             meta = json.loads((checkpoint_dir(name, suite) / "config.json").read_text())
-            train_minutes[name][suite] = meta["training"]["minutes_this_run"]
-            # the machine's speed when it trained, where its record has it
-            train_gflops[name][suite] = meta["training"].get("sgemm_gflops")
             cfg = EvalConfig(name, suite, args.episodes_per_task, seeds,
                              weights_sha256=weights_digest(policy))
             run = Path("runs/benchmarks/clean_fr") / f"{name}_{suite}_{cfg.key()}"
@@ -67,31 +107,39 @@ def main() -> None:
                 minutes = json.loads(timing.read_text())["minutes_per_500"]
             else:
                 minutes = float("nan")
-            fr[name][suite] = r["fr_mean"]
-            fr_std[name][suite] = r["fr_std"]
-            eval_minutes[name][suite] = round(minutes, 3)
-            tasks[name][suite] = r["tasks"]
+            rows[name, suite] = {
+                "fr": r["fr_mean"], "fr_std": r["fr_std"],
+                "train_minutes": meta["training"]["minutes_this_run"],
+                "eval_minutes_per_suite": round(minutes, 3), "tasks": r["tasks"],
+                # the machine's speed when it trained, where its record has it
+                "train_sgemm_gflops": meta["training"].get("sgemm_gflops"),
+                "source": {**now, "sgemm_gflops": sgemm_gflops()},
+            }
             print(f"{name} {suite}: FR {100 * r['fr_mean']:.1f} +- {100 * r['fr_std']:.1f} "
                   f"({r['episodes']} episodes, {minutes:.2f} min per 500)")
-        if fr[name]:
-            fr[name]["average"] = sum(fr[name].values()) / len(fr[name])
+    metrics: dict[str, dict] = {f: {} for f in FIELDS}
+    details: dict[str, dict] = {"per_task_fr": {}, "train_sgemm_gflops": {}, "measured": {}}
+    for (name, suite), row in sorted(rows.items()):
+        for f in FIELDS:
+            metrics[f].setdefault(name, {})[suite] = row[f]
+        details["per_task_fr"].setdefault(name, {})[suite] = row["tasks"]
+        details["train_sgemm_gflops"].setdefault(name, {})[suite] = row["train_sgemm_gflops"]
+        details["measured"].setdefault(name, {})[suite] = row["source"]
+    for by_suite in metrics["fr"].values():
+        by_suite["average"] = sum(by_suite.values()) / len(by_suite)
     record(
         "clean_fr",
+        metrics,
         {
-            "fr": fr,
-            "fr_std": fr_std,
-            "train_minutes": train_minutes,
-            "eval_minutes_per_suite": eval_minutes,
-        },
-        {
-            "per_task_fr": tasks,
-            "train_sgemm_gflops": train_gflops,
+            **details,
             "without_checkpoints": missing,
             "episodes_per_task": args.episodes_per_task,
             "seeds": seeds,
             "camera_jitter": EvalConfig("x", "spatial").camera_jitter,
             "note": "eval minutes are per 500 episodes (one seed), from the evaluation's "
-                    "uninterrupted first run on this machine (NaN if it was interrupted); "
+                    "uninterrupted first run on the machine that measured it (NaN if it was "
+                    "interrupted); `measured` names the commit, date and the machine's "
+                    "float32 matmul rate of each row (--update keeps rows of earlier runs); "
                     "an average is over the suites that policy has checkpoints for",
         },
     )
