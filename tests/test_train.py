@@ -72,19 +72,3 @@ def test_demos_record_where_the_moved_object_is(demos):
             states, where = g["states"][:], g["target_pos"][:]
             assert np.allclose(where, states[:, 4 * slot : 4 * slot + 3])
 
-
-
-def test_opening_frames_are_drawn_as_often_as_weighted(demos):
-    from vlarmor.train import Demos, draw_frames
-
-    frames = Demos([demos], ("agentview",), 1)
-    opening = (frames.frame_t < 15).float()
-    cfg = TrainConfig("tiny-ar", [demos], "unused", batch_size=20000, opening_weight=4.0)
-    drawn = opening[draw_frames(frames, cfg, torch.Generator().manual_seed(0))].mean()
-    expected = 4 * opening.sum() / (4 * opening.sum() + (1 - opening).sum())
-    assert abs(drawn - expected) < 0.015
-    uniform = opening[draw_frames(frames, TrainConfig("tiny-ar", [demos], "unused",
-                      batch_size=20000), torch.Generator().manual_seed(0))].mean()
-    assert abs(uniform - opening.mean()) < 0.015
-    with pytest.raises(VlarmorError, match="opening weight"):
-        train(TrainConfig("tiny-ar", [demos], "unused", opening_weight=0.0))

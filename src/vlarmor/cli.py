@@ -76,8 +76,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     data = [d for arg in args.data for d in arg.split(",") if d]
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
-                      batch_size=args.batch_size, lr=args.lr,
-                      opening_weight=args.opening_weight, seed=args.seed)
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -486,8 +485,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--opening-weight", type=float, default=1.0,
-                   help="draw each demonstration's first 15 frames this many times as often")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train)
 

@@ -39,11 +39,6 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup: int = 200
     contrastive_weight: float = 0.1
-    # the first ``opening_frames`` frames of every demonstration are drawn ``opening_weight``
-    # times as often as the rest: there the gripper is still far from every object, and only
-    # the instruction says which one to go for (spatial: two identical bowls)
-    opening_frames: int = 15
-    opening_weight: float = 1.0
     bin_sigma: float = 2.0  # tiny-ar: width (in bins) of the Gaussian-smoothed bin targets
     shift: int = 4
     checkpoint_every: int = 250
@@ -55,7 +50,7 @@ class Demos:
 
     def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-        actions, proprio, instructions, chunk_idx, demo_of, frame_t = [], [], [], [], [], []
+        actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -82,7 +77,6 @@ class Demos:
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
-                    frame_t.append(t)
                     chunk_idx.append(start + np.minimum(t[:, None] + np.arange(chunk), n - 1))
                     start += n
         self.images = {c: torch.from_numpy(np.concatenate(v)) for c, v in images.items()}
@@ -90,7 +84,6 @@ class Demos:
         self.proprio = torch.from_numpy(np.concatenate(proprio))
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
-        self.frame_t = torch.from_numpy(np.concatenate(frame_t))  # step within it
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
@@ -115,14 +108,6 @@ def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Ten
     bias = 0.1 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
     mean = images.mean(dim=(1, 2, 3), keepdim=True)
     return ((images - mean) * gain + mean + bias).clamp(0, 1)
-
-
-def draw_frames(demos: Demos, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
-    """A batch of frame indices, the opening frames weighted by ``cfg.opening_weight``."""
-    if cfg.opening_weight == 1.0:  # uniform: the draw of runs before opening_weight existed
-        return torch.randint(0, len(demos), (cfg.batch_size,), generator=gen)
-    weight = torch.where(demos.frame_t < cfg.opening_frames, cfg.opening_weight, 1.0)
-    return torch.multinomial(weight, cfg.batch_size, replacement=True, generator=gen)
 
 
 def flow_times(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -179,8 +164,6 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.policy not in ("tiny-ar", "tiny-oft", "tiny-flow"):
         raise VlarmorError(f"unknown policy {cfg.policy!r}; vlarmor trains tiny-ar, tiny-oft, "
                            "tiny-flow")
-    if not cfg.opening_weight > 0:
-        raise VlarmorError(f"opening weight must be positive, got {cfg.opening_weight}")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     probe_cfg = TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>", "<act>"])
@@ -217,7 +200,7 @@ def train(cfg: TrainConfig) -> Path:
             0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = draw_frames(demos, cfg, gen)
+        idx = torch.randint(0, len(demos), (cfg.batch_size,), generator=gen)
         batch = {
             "images": {c: augment(demos.images[c][idx].permute(0, 3, 1, 2).float() / 255,
                                   cfg.shift, gen) for c in model_cfg.cameras},
