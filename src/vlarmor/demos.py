@@ -53,8 +53,8 @@ class Episode:
     success: bool = False
 
 
-def flat_state(env: TabletopVecEnv, e: int) -> np.ndarray:
-    s = env.state()
+def flat_state(s: dict[str, np.ndarray], e: int) -> np.ndarray:
+    """Env ``e``'s part of ``TabletopVecEnv.state()``, flattened."""
     objects = np.concatenate([s["obj_pos"][e], s["obj_yaw"][e][:, None]], axis=1).ravel()
     return np.concatenate([objects, s["grip_pos"][e], s["grip_width"][e : e + 1]])
 
@@ -104,14 +104,14 @@ def run_expert(
         obs = env.observation
         actions, labels = expert.act_and_label()
         if record:
-            moving, positions = expert.moving(), env.state()["obj_pos"]
+            s, moving = env.state(), expert.moving()
             for e, ep in running.items():
                 ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
                 ep.frames["eye_in_hand_rgb"].append(obs["wrist_rgb"][e])
                 for key in ("ee_pos", "gripper_states", "joint_states"):
                     ep.frames[key].append(obs[key][e])
-                ep.states.append(flat_state(env, e))
-                ep.targets.append(positions[e, moving[e]])
+                ep.states.append(flat_state(s, e))
+                ep.targets.append(s["obj_pos"][e, moving[e]])
         for e, ep in running.items():
             ep.actions.append(actions[e])
             ep.labels.append(labels[e])

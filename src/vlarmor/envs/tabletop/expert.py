@@ -103,8 +103,10 @@ class ScriptedExpert:
         half = self._cat["half"][np.maximum(cats, 0)]  # [N, O, 3]
         graspable = (cats >= 0) & ((self._cat["flags"][np.maximum(cats, 0)] & scene.GRASPABLE) > 0)
         d = grip[:, None] - pos
-        near = (np.abs(d[..., 0]) < 0.035) & (np.abs(d[..., 1]) < 0.035) & (
-            d[..., 2] > -0.02) & (d[..., 2] < 0.7 * half[..., 2] + 0.01)
+        xy, margin = scene.GRASP_XY + 0.01, 0.01
+        near = (np.abs(d[..., 0]) < xy) & (np.abs(d[..., 1]) < xy) & (
+            d[..., 2] > -scene.GRASP_BELOW - margin) & (
+            d[..., 2] < scene.GRASP_UP * half[..., 2] + margin)
         return (graspable & near).any(1) | (s["held"] >= 0)
 
     # ----------------------------------------------------------------------------------

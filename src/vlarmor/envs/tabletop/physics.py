@@ -146,10 +146,11 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
             width = 2.0 * min(cat_half[cq, 0], cat_half[cq, 1])
             if not (after <= width <= before):
                 continue
-            if abs(gx - obj_pos[n, q, 0]) > 0.025 or abs(gy - obj_pos[n, q, 1]) > 0.025:
+            if (abs(gx - obj_pos[n, q, 0]) > scene.GRASP_XY
+                    or abs(gy - obj_pos[n, q, 1]) > scene.GRASP_XY):
                 continue
             z0 = obj_pos[n, q, 2]
-            if not (z0 - 0.01 <= gz <= z0 + 0.7 * cat_half[cq, 2]):
+            if not (z0 - scene.GRASP_BELOW <= gz <= z0 + scene.GRASP_UP * cat_half[cq, 2]):
                 continue
             if z0 + cat_half[cq, 2] > best_top:
                 best, best_top = q, z0 + cat_half[cq, 2]

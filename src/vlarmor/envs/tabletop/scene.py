@@ -24,6 +24,11 @@ LAYOUT_HALF_Y = 0.19
 MAX_DELTA = 0.02  # metres per step at |action| = 1
 GRIPPER_MAX_WIDTH = 0.11
 GRIPPER_RATE = 0.025  # finger opening change per step
+# closing fingers take an object whose centre is within GRASP_XY in x and y, and whose base is
+# from GRASP_BELOW under the fingertips to GRASP_UP of its half-height above them
+GRASP_XY = 0.025
+GRASP_BELOW = 0.01
+GRASP_UP = 0.7
 # steps of opening before a held object slips out, as a real gripper takes several frames:
 # so a demonstration holds that many release frames rather than one
 RELEASE_STEPS = 3
