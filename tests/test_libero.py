@@ -1,8 +1,10 @@
 """LIBERO smoke tests: create an environment, restore an official initial state, step it, run
-a short evaluation through the ledger and resume a killed one; bad input."""
+a short evaluation through the ledger and resume a killed one; the expert's demonstrations in
+LIBERO's layout train a policy; bad input."""
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("libero.libero")
 
@@ -124,15 +126,48 @@ def test_missing_extra_or_egl_is_one_line_naming_what_to_install(monkeypatch):
         libero.require_libero()
 
 
-def test_the_expert_puts_the_object_in_the_basket():
-    env = libero.LiberoVecEnv(SUITE, 1, image_size=64)
-    expert = libero.LiberoExpert(env)
+def test_expert_demos_in_liberos_layout_train_a_policy_that_acts_in_libero(tmp_path):
+    import h5py
+
+    from vlarmor.libero_demos import collect_libero
+    from vlarmor.policies import load_policy
+    from vlarmor.train import Demos, TrainConfig, train
+
+    out = tmp_path / "demos.hdf5"
+    summary = collect_libero(SUITE, 1, out, task_ids=[0], noise=0.05)
+    assert summary["demos_written"] == 1, "the expert did not put the object in the basket"
+    with h5py.File(out) as f:
+        g = f["data/demo_0"]
+        n = g.attrs["num_samples"]
+        assert g["actions"].shape == (n, 7) and g["robot_states"].shape == (n, 9)
+        obs = g["obs"]
+        assert obs["agentview_rgb"].shape == (n, 128, 128, 3)
+        assert obs["joint_states"].shape == (n, 7)  # LIBERO's: the arm's joint angles
+        assert obs["ee_states"].shape == (n, 6) and obs["gripper_states"].shape == (n, 2)
+        # the expert's commands are the labels; the executed actions carry the noise
+        assert not np.allclose(g["actions"][:, :3], g["expert_actions"][:, :3])
+        first = obs["agentview_rgb"][0]
+        state = np.concatenate([obs["ee_states"][0], obs["gripper_states"][0]])
+    demos = Demos([str(out)], ("agentview", "wrist"), 1, 64)
+    # the policy is trained on what the evaluation gives it: the protocol's frames and state
+    assert torch.equal(demos.images["agentview"][0],
+                       torch.from_numpy(np.array(libero.process_frame(first, 64))))
+    assert np.allclose(demos.proprio[0].numpy(), state, atol=1e-6)
+    ckpt = train(TrainConfig("tiny-ar", [str(out)], str(tmp_path / "ar"), steps=2,
+                             batch_size=8))
+    policy = load_policy(f"tiny-ar:{ckpt}")
+    assert policy.cfg.action_dim == 7 and policy.cfg.proprio_dim == 8
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=2)
     try:
         env.reset_envs([0], [0], [0], [0])
-        expert.reset([0])
-        term = trunc = np.zeros(1, bool)
-        while not (term[0] or trunc[0]):
-            _, _, term, trunc, _ = env.step(expert.act([0]))
-        assert term[0], f"the expert ended in phase {expert.phase[0]}"
+        action = policy.act(env.observation, env.instructions, env_ids=[0])
+        assert action.shape == (1, 7)
+        env.step(action)
     finally:
         env.close()
+
+
+def test_tabletop_only_data_options_are_refused_for_libero(tmp_path, capsys):
+    assert main(["data", "--env", "libero", "--suite", SUITE, "--perturb", "0.1",
+                 "--out", str(tmp_path / "d.hdf5")]) == 2
+    assert "--perturb: tabletop only" in capsys.readouterr().err

@@ -62,6 +62,24 @@ def _load_texture(path: str | None) -> np.ndarray:
 def cmd_data(args: argparse.Namespace) -> None:
     from vlarmor.demos import collect
 
+    if args.env == "libero":
+        from vlarmor.libero_demos import collect_libero
+
+        tabletop_only = {"--perturb": args.perturb, "--early-close": args.early_close,
+                         "--camera-jitter": args.camera_jitter}
+        given = [name for name, value in tabletop_only.items() if value]
+        if given or args.image_size != 64:
+            raise VlarmorError(f"{', '.join(given) or '--image-size'}: tabletop only (LIBERO's "
+                               "demonstrations keep the frames as rendered)")
+        summary = collect_libero(args.suite, args.episodes_per_task, Path(args.out),
+                                 _seeds(args.tasks) if args.tasks else None, args.noise,
+                                 args.seed, args.max_steps)
+        print(json.dumps(summary))
+        return
+    if args.env != "tabletop":
+        raise VlarmorError(f"unknown benchmark {args.env!r}; known: tabletop, libero")
+    if args.tasks or args.max_steps:
+        raise VlarmorError("--tasks and --max-steps are for --env libero")
     for suite in _suites(args.suite):
         out = Path(args.out)
         if args.suite == "all" or "," in args.suite:
@@ -172,6 +190,10 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     libero = args.env == "libero"
     if args.env not in ("tabletop", "libero"):
         raise VlarmorError(f"unknown benchmark {args.env!r}; known: tabletop, libero")
+    if args.workers < 0:
+        raise VlarmorError(f"--workers must be 0 or more, got {args.workers}")
+    if args.ray_address and not args.workers:
+        raise VlarmorError("--ray-address is for --workers N")
     if libero and args.heatmaps:
         raise VlarmorError("--heatmaps runs on the tabletop for now")
     suites = [s.strip() for s in args.suite.split(",")] if libero else _suites(args.suite)
@@ -181,20 +203,29 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             from vlarmor.envs.libero import suite_tasks as libero_tasks
 
             libero_tasks(suite)  # an unknown suite is named before the policy loads
-        policy = load_policy(args.policy, suite)
+        if args.workers:
+            from vlarmor.evaluate.distributed import RemotePolicy, connect
+
+            policy = RemotePolicy(connect(args.ray_address, args.workers), args.policy, suite)
+        else:
+            policy = load_policy(args.policy, suite)
         cfg = EvalConfig(args.policy, suite, args.episodes_per_task, _seeds(args.seeds),
                          args.camera_jitter, num_envs, condition, digest,
                          args.placement if args.patch else "digital", side_cm,
                          env=args.env, max_steps=args.max_steps,
-                         task_ids=_seeds(args.tasks) if args.tasks else None)
+                         task_ids=_seeds(args.tasks) if args.tasks else None,
+                         workers=args.workers)
         out = None
         if args.out:
             out = Path(args.out) / suite if args.suite == "all" or "," in args.suite \
                 else Path(args.out)
-        r = evaluate(cfg, policy, out, patch=texture)
+        r = evaluate(cfg, policy, out, patch=texture, ray_address=args.ray_address)
         results.append(r)
+        if args.workers:
+            policy.close()
         if args.heatmaps:
-            _heatmaps(policy, cfg, texture, (out or cfg.default_dir()))
+            local = load_policy(args.policy, suite) if args.workers else policy
+            _heatmaps(local, cfg, texture, (out or cfg.default_dir()))
         if args.json:
             print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
                                                 "fr_std", "episodes", "tasks")}))
@@ -475,6 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--camera-jitter", type=float, default=0.0,
                    help="std (m) of the agentview camera's per-episode pose jitter")
+    p.add_argument("--env", default="tabletop",
+                   help="tabletop or libero (LIBERO's scripted pick-and-place expert, in "
+                        "LIBERO's HDF5 layout)")
+    p.add_argument("--tasks", help="LIBERO: a subset of the suite's task ids, e.g. 0,3")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="LIBERO: step limit per episode instead of the protocol's")
     p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("train", help="behaviour cloning of a tiny VLA (resumes in --out)")
@@ -499,6 +536,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=int, default=None,
                    help="environments run side by side (default: 50 tabletop, 4 LIBERO)")
     p.add_argument("--env", default="tabletop", help="tabletop or libero")
+    p.add_argument("--workers", type=int, default=0,
+                   help="run the environments in this many Ray actors, the policy batched on "
+                        "an actor of its own (a GPU where the cluster has one)")
+    p.add_argument("--ray-address", default=None,
+                   help="with --workers: a running Ray cluster (default: start Ray here)")
     p.add_argument("--tasks", help="a subset of the suite's task ids, e.g. 0,3")
     p.add_argument("--max-steps", type=int, default=None,
                    help="LIBERO: step limit instead of the protocol's (quick looks)")

@@ -45,10 +45,37 @@ class TrainConfig:
     seed: int = 0
 
 
+def is_libero(obs: h5py.Group) -> bool:
+    """LIBERO's layout (its datasets, ``vlarmor data --env libero``) keeps the end-effector
+    state; the tabletop's keeps its own ``joint_states``."""
+    return "ee_states" in obs
+
+
+def frames_of(obs: h5py.Group, key: str, image_size: int) -> np.ndarray:
+    """A demo's frames: LIBERO's as the evaluation gives them to the policy (as rendered,
+    through OpenVLA's pre-processing to ``image_size``); the tabletop's as stored."""
+    frames = obs[key][:]
+    if is_libero(obs):
+        from vlarmor.envs.libero import process_frame
+
+        return np.stack([process_frame(f, image_size) for f in frames])
+    return frames
+
+
+def proprio_of(obs: h5py.Group) -> np.ndarray:
+    """The proprio state the evaluation gives the policy as ``joint_states``: in LIBERO, OFT's
+    8-dim end-effector state (LIBERO's own ``joint_states`` are the arm's joint angles)."""
+    if is_libero(obs):
+        return np.concatenate([obs["ee_states"][:], obs["gripper_states"][:]], 1).astype(
+            np.float32)
+    return obs["joint_states"][:].astype(np.float32)
+
+
 class Demos:
     """Every frame of every demo in memory, with the instruction and action chunk per frame."""
 
-    def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int) -> None:
+    def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int,
+                 image_size: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
         start = 0
@@ -71,9 +98,9 @@ class Demos:
                     n = g["actions"].shape[0]
                     label = "expert_actions" if "expert_actions" in g else "actions"
                     for cam in cameras:
-                        images[cam].append(g["obs"][OBS_KEY[cam]][:])
+                        images[cam].append(frames_of(g["obs"], OBS_KEY[cam], image_size))
                     actions.append(g[label][:].astype(np.float32))
-                    proprio.append(g["obs"]["joint_states"][:].astype(np.float32))
+                    proprio.append(proprio_of(g["obs"]))
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
@@ -168,9 +195,15 @@ def train(cfg: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     probe_cfg = TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>", "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
-    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk)
+    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk, probe_cfg.image_size)
+    for cam, frames in demos.images.items():
+        if tuple(frames.shape[1:3]) != (probe_cfg.image_size,) * 2:
+            raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
+                               f"{cfg.policy} sees {probe_cfg.image_size}x"
+                               f"{probe_cfg.image_size} (vlarmor data --image-size)")
     acts = demos.actions.numpy()
     model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
+    model_cfg.action_dim = acts.shape[1]
     model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
     model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
     model_cfg.proprio_dim = demos.proprio.shape[1]

@@ -148,7 +148,7 @@ class Frames:
     def __init__(self, paths: list[str], policy, val_fraction: float) -> None:
         from vlarmor.train import Demos
 
-        self.demos = Demos(paths, policy.cameras, policy.chunk)
+        self.demos = Demos(paths, policy.cameras, policy.chunk, policy.image_size)
         demo_of = self.demos.demo_of
         n_demos = int(demo_of.max()) + 1
         held_out = max(1, round(val_fraction * n_demos))

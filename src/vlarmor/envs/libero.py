@@ -227,6 +227,10 @@ class LiberoVecEnv:
         info = {"steps": self.steps.copy(), "success": term.copy(), "active": self.active.copy()}
         return self.observation, np.zeros(self.num_envs), term, trunc, info
 
+    def sim_state(self, e: int) -> np.ndarray:
+        """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""
+        return self._envs[e].sim.get_state().flatten()
+
     def goal(self, e: int) -> list:
         """The BDDL goal of slot ``e``'s task: [[predicate, object, target], ...]."""
         return self._envs[e].env.parsed_problem["goal_state"]

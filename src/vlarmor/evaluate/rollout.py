@@ -13,6 +13,7 @@ import json
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -45,12 +46,14 @@ class EvalConfig:
     max_steps: int | None = None  # LIBERO: instead of the protocol's limit (quick looks)
     task_ids: list[int] | None = None  # a subset of the suite's tasks (default: all)
     tabletop_version: int = SIM_VERSION  # the simulation the episodes ran in
+    workers: int = 0  # Ray simulator workers (0: the environments run in this process)
 
     def key(self) -> str:
         """A short hash of everything that changes the outcomes (not num_envs). The fields
         added later are left out at their defaults, so older run directories keep their key."""
         d = asdict(self)
         d.pop("num_envs")
+        d.pop("workers")
         for name, default in (("env", "tabletop"), ("max_steps", None), ("task_ids", None)):
             if d[name] == default:
                 d.pop(name)
@@ -82,7 +85,10 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
 
 def weights_digest(policy) -> str:
     """A digest of the policy's weights (its torch module's state), "" for a policy with none:
-    a run directory resumes only with the weights it started with."""
+    a run directory resumes only with the weights it started with. A policy served by a Ray
+    actor computes it there."""
+    if callable(getattr(policy, "weights_digest", None)):
+        return policy.weights_digest()
     model = getattr(policy, "model", None)
     if not isinstance(model, torch.nn.Module):
         return ""
@@ -157,12 +163,24 @@ def scene_patch(texture: np.ndarray, placement: str, image_size: int,
     raise VlarmorError(f"unknown placement {placement!r}; known: digital, physical")
 
 
+def make_env(cfg: EvalConfig, image_size: int, num_envs: int):
+    """The vectorised environment of ``num_envs`` slots the evaluation runs in."""
+    if cfg.env == "libero":
+        from vlarmor.envs import libero as libero_env
+
+        return libero_env.LiberoVecEnv(cfg.suite, num_envs, image_size, cfg.max_steps)
+    return TabletopVecEnv(cfg.suite, num_envs=num_envs, image_size=image_size,
+                          camera_jitter=cfg.camera_jitter)
+
+
 def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
-             patch: np.ndarray | None = None) -> dict:
+             patch: np.ndarray | None = None, ray_address: str | None = None) -> dict:
     """Run (or resume) an evaluation into ``run_dir``; returns its results. ``patch``, an
     HxWx3 texture in [0, 1], is pasted digitally into the agentview frames, or (placement
     physical) laid on the table at a pose drawn from each episode's seed, seen by every
-    camera."""
+    camera. With ``cfg.workers`` the environments run in that many Ray actors, on the
+    cluster at ``ray_address`` or on a Ray started here; ``policy`` may then be a
+    ``RemotePolicy``."""
     if (patch is None) != (not cfg.patch_sha256) or (
             patch is not None and texture_digest(patch) != cfg.patch_sha256):
         raise VlarmorError("the evaluation's patch_sha256 must be the given patch's digest")
@@ -218,10 +236,15 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     resumed = finished
     if todo:
         n_envs = min(cfg.num_envs, len(todo))
-        env = (libero_env.LiberoVecEnv(cfg.suite, n_envs, policy.image_size, cfg.max_steps)
-               if libero else TabletopVecEnv(cfg.suite, num_envs=n_envs,
-                                            image_size=policy.image_size,
-                                            camera_jitter=cfg.camera_jitter))
+        if cfg.workers:
+            from vlarmor.evaluate.distributed import RayVecEnv, connect
+
+            ray = connect(ray_address, cfg.workers)
+            action_dim = (libero_env.LiberoVecEnv if libero else TabletopVecEnv).action_dim
+            env = RayVecEnv(ray, partial(make_env, cfg, policy.image_size), n_envs,
+                            min(cfg.workers, n_envs), action_dim)
+        else:
+            env = make_env(cfg, policy.image_size, n_envs)
         slots: dict[int, tuple[int, int, int]] = {}
 
         def start(free: list[int]) -> None:
@@ -261,7 +284,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
                 start(ended)
         if not quiet:
             print(file=sys.stderr)
-        if libero:
+        if libero or cfg.workers:
             env.close()
     rows = ledger.rows()
     ledger.close()
