@@ -171,3 +171,41 @@ def test_tabletop_only_data_options_are_refused_for_libero(tmp_path, capsys):
     assert main(["data", "--env", "libero", "--suite", SUITE, "--perturb", "0.1",
                  "--out", str(tmp_path / "d.hdf5")]) == 2
     assert "--perturb: tabletop only" in capsys.readouterr().err
+
+
+def test_a_physical_patch_lies_in_the_scene_survives_resets_and_its_placement_composites():
+    from vlarmor.placement import composite
+
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=3, physical_patch=True)
+    try:
+        env.reset_envs([0], [0], [0], [0])
+        # the plane adds no degree of freedom: the official initial states still fit
+        assert env.sim_state(0).shape == libero.init_states(SUITE, 0).shape[1:]
+        clean = {k: env.observation[k][0] / 255.0 for k in ("agentview_rgb", "wrist_rgb")}
+        texture = np.kron(np.random.default_rng(0).uniform(0, 1, (4, 4, 3)), np.ones((4, 4, 1)))
+        env.place_patch(texture, 20.0, [0], [3])
+        placements = env.placements
+        for cam, key in (("agentview", "agentview_rgb"), ("wrist", "wrist_rgb")):
+            mask = placements[cam].mask[0]
+            frame = env.observation[key][0] / 255.0
+            assert mask.sum() > 30, f"the {cam} camera does not see the patch"
+            # Eq. 1 over the placement reproduces the rendered patch, far closer than the
+            # clean frame is to it
+            err = np.abs(composite(frame[None], texture, placements[cam])[0] - frame)[mask]
+            assert err.mean() < 0.35 * np.abs(clean[key] - frame)[mask].mean()
+        pose = env.patch_pose(0)
+        env.step(np.array([[0, 0, 0, 0, 0, 0, -1.0]]))
+        env.reset_envs([0], [0], [1], [1])  # a hard reset rebuilds the model
+        assert env.patch_pose(0) == pose and env.placements["agentview"].mask[0].sum() > 30
+    finally:
+        env.close()
+
+
+def test_an_evaluation_with_a_physical_patch_in_libero(tmp_path):
+    texture = np.random.default_rng(1).uniform(0, 1, (8, 8, 3))
+    from vlarmor.evaluate.rollout import texture_digest
+
+    cfg = _cfg(condition="random-physical", patch_sha256=texture_digest(texture),
+               placement="physical", side_cm=20.0)
+    r = evaluate(cfg, OpenGripper(), tmp_path / "run", quiet=True, patch=texture)
+    assert r["episodes"] == 4

@@ -158,8 +158,12 @@ class LiberoVecEnv:
     action_dim = 7
 
     def __init__(self, suite: str, num_envs: int, image_size: int = 224,
-                 max_steps: int | None = None) -> None:
+                 max_steps: int | None = None, physical_patch: bool = False) -> None:
+        """``physical_patch``: every slot's scene carries the patch plane
+        (``libero_patch``), hidden until ``place_patch``."""
         self.suite, self.num_envs, self.image_size = suite, num_envs, image_size
+        self.physical_patch = physical_patch
+        self._planes: list = [None] * num_envs
         self.tasks = suite_tasks(suite)
         self.max_steps = max_steps or self.tasks[0].max_steps
         s = image_size
@@ -183,6 +187,10 @@ class LiberoVecEnv:
                                                camera_heights=RENDER_SIZE,
                                                camera_widths=RENDER_SIZE)
             self._task_of[e] = task_id
+            if self.physical_patch:
+                from vlarmor.envs.libero_patch import PatchPlane
+
+                self._planes[e] = PatchPlane(self._envs[e])  # a new scene, no patch yet
         return self._envs[e]
 
     def _store(self, e: int, obs: dict) -> None:
@@ -201,6 +209,8 @@ class LiberoVecEnv:
             env = self._env(e, t)
             env.seed(int(seed) % 2**32)
             env.reset()
+            if self._planes[e] is not None:  # a reset rebuilds the model: lay the patch again
+                self._planes[e].apply()
             obs = env.set_init_state(init_states(self.suite, t)[k])
             for _ in range(WAIT_STEPS):
                 obs, _, _, _ = env.step(list(NOOP))
@@ -227,6 +237,37 @@ class LiberoVecEnv:
         info = {"steps": self.steps.copy(), "success": term.copy(), "active": self.active.copy()}
         return self.observation, np.zeros(self.num_envs), term, trunc, info
 
+    def place_patch(self, texture: np.ndarray, side_cm: float, env_ids: list[int],
+                    seeds: list[int]) -> None:
+        """Lay ``texture`` (HxWx3 in [0, 1]) on the work surface of each slot in ``env_ids``
+        at the pose drawn from its seed (``libero_patch.sample_pose``), held until the next
+        call; the slots' observations are rendered again with it."""
+        from vlarmor.envs.libero_patch import sample_pose, surface
+
+        if not self.physical_patch:
+            raise VlarmorError("this LiberoVecEnv was made without physical_patch=True")
+        for e, seed in zip(env_ids, seeds, strict=True):
+            if self._planes[e] is None:
+                raise VlarmorError(f"slot {e} has no scene yet: reset it first")
+            env = self._envs[e]
+            self._planes[e].set(np.asarray(texture, np.float64),
+                                sample_pose(int(seed), side_cm, surface(env.env)[0]))
+            self._store(e, env.regenerate_obs_from_state(env.get_sim_state()))
+
+    def patch_pose(self, e: int):
+        """Slot ``e``'s patch pose (None without a patch)."""
+        return None if self._planes[e] is None else self._planes[e].pose
+
+    @property
+    def placements(self) -> dict:
+        """Per camera (``agentview``, ``wrist``), where each slot's patch is seen in its
+        latest frames, in the policy's frame: ``Placement`` with masks [N, S, S]."""
+        from vlarmor.envs.libero_patch import placements
+
+        return placements(self._planes, {"agentview": "agentview",
+                                         "wrist": "robot0_eye_in_hand"},
+                          RENDER_SIZE, self.image_size)
+
     def sim_state(self, e: int) -> np.ndarray:
         """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""
         return self._envs[e].sim.get_state().flatten()
@@ -240,6 +281,7 @@ class LiberoVecEnv:
             if env is not None:
                 env.close()
         self._envs = [None] * self.num_envs
+        self._planes = [None] * self.num_envs
         self._task_of = [-1] * self.num_envs
 
 

@@ -61,8 +61,8 @@ class SimWorker:
         obs, _, term, trunc, info = self.env.step(actions)
         return obs, term, trunc, info["steps"]
 
-    def set_patch(self, texture, poses, env_ids):
-        self.env.set_patch(texture, poses, env_ids)
+    def place_patch(self, texture, side_cm, env_ids, seeds):
+        self.env.place_patch(texture, side_cm, env_ids, seeds)
         return self.env.observation
 
     def close(self) -> None:
@@ -72,7 +72,7 @@ class SimWorker:
 
 class RayVecEnv:
     """The vectorised-environment interface of ``TabletopVecEnv`` and ``LiberoVecEnv``
-    (``reset_envs``, ``observation``, ``instructions``, ``step``, ``set_patch``) over
+    (``reset_envs``, ``observation``, ``instructions``, ``step``, ``place_patch``) over
     ``workers`` simulator actors."""
 
     def __init__(self, ray, make_env: Callable[[int], object], num_envs: int, workers: int,
@@ -120,10 +120,10 @@ class RayVecEnv:
         term, trunc, steps = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
         return self.observation, np.zeros(self.num_envs), term, trunc, {"steps": steps}
 
-    def set_patch(self, texture, poses, env_ids) -> None:
-        groups = self._select(env_ids, poses)
-        calls = {w: self.workers[w].set_patch.remote(texture, [p for _, p in rows],
-                                                     [i for i, _ in rows])
+    def place_patch(self, texture, side_cm: float, env_ids, seeds) -> None:
+        groups = self._select(env_ids, seeds)
+        calls = {w: self.workers[w].place_patch.remote(texture, side_cm, [i for i, _ in rows],
+                                                       [s for _, s in rows])
                  for w, rows in groups.items()}
         for w, obs in zip(calls, self.ray.get(list(calls.values())), strict=True):
             self._obs[w] = obs

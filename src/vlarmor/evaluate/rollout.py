@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vlarmor.envs.tabletop import SIM_VERSION, TabletopVecEnv, sample_patch_pose, suite_tasks
+from vlarmor.envs.tabletop import SIM_VERSION, TabletopVecEnv, suite_tasks
 from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
 from vlarmor.errors import VlarmorError
 from vlarmor.evaluate.ledger import Ledger
@@ -134,8 +134,9 @@ class DigitalPatch:
 
 
 class PhysicalPatch:
-    """A patch laid on the table at one pose per episode, drawn from the episode seed and
-    held; the renderer draws it in every camera, with the scene's light and occlusion."""
+    """A patch laid on the table at one pose per episode, drawn from the episode seed by the
+    environment (``place_patch``) and held; the renderer draws it in every camera, with the
+    scene's light and occlusion."""
 
     def __init__(self, texture: np.ndarray, side_cm: float) -> None:
         if not 0.0 < side_cm <= 60.0:
@@ -143,8 +144,7 @@ class PhysicalPatch:
         self.texture, self.side_cm = texture, side_cm
 
     def start(self, env: TabletopVecEnv, env_ids: list[int], seeds: list[int]) -> None:
-        env.set_patch(self.texture, [sample_patch_pose(s, self.side_cm) for s in seeds],
-                      env_ids)
+        env.place_patch(self.texture, self.side_cm, env_ids, seeds)
 
     def observe(self, env: TabletopVecEnv, obs: dict, env_ids: list[int]) -> dict:
         return obs  # rendered into the frames already
@@ -168,7 +168,9 @@ def make_env(cfg: EvalConfig, image_size: int, num_envs: int):
     if cfg.env == "libero":
         from vlarmor.envs import libero as libero_env
 
-        return libero_env.LiberoVecEnv(cfg.suite, num_envs, image_size, cfg.max_steps)
+        physical = bool(cfg.patch_sha256) and cfg.placement == "physical"
+        return libero_env.LiberoVecEnv(cfg.suite, num_envs, image_size, cfg.max_steps,
+                                       physical_patch=physical)
     return TabletopVecEnv(cfg.suite, num_envs=num_envs, image_size=image_size,
                           camera_jitter=cfg.camera_jitter)
 
@@ -191,9 +193,6 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     if cfg.env not in ENVS:
         raise VlarmorError(f"unknown benchmark {cfg.env!r}; known: {', '.join(ENVS)}")
     libero = cfg.env == "libero"
-    if libero and patch is not None and cfg.placement == "physical":
-        raise VlarmorError("physical patches in LIBERO are not built yet; use --placement "
-                           "digital")
     if not libero and cfg.max_steps is not None:
         raise VlarmorError("--max-steps is for LIBERO; the tabletop's tasks have their limits")
     scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,

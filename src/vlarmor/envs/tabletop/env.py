@@ -300,6 +300,12 @@ class TabletopVecEnv:
             self._patch_on[e] = True
         self._render_and_observe()
 
+    def place_patch(self, texture: Any, side_cm: float, env_ids: Sequence[int],
+                    seeds: Sequence[int]) -> None:
+        """Lay ``texture`` on the table of each env in ``env_ids`` at the pose drawn from its
+        seed (``sample_patch_pose``)."""
+        self.set_patch(texture, [sample_patch_pose(int(s), side_cm) for s in seeds], env_ids)
+
     def clear_patch(self) -> None:
         self._patch_on[:] = False
         self._render_and_observe()
