@@ -2,6 +2,8 @@
 a short evaluation through the ledger and resume a killed one; the expert's demonstrations in
 LIBERO's layout train a policy; bad input."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -209,3 +211,29 @@ def test_an_evaluation_with_a_physical_patch_in_libero(tmp_path):
                placement="physical", side_cm=20.0)
     r = evaluate(cfg, OpenGripper(), tmp_path / "run", quiet=True, patch=texture)
     assert r["episodes"] == 4
+
+
+def test_a_physical_attack_on_liberos_frames(tmp_path):
+    from safetensors.torch import load_file
+
+    from vlarmor.attacks.optimise import AttackConfig, attack
+    from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
+    from vlarmor.policies.tiny.tokenizer import build_vocab
+
+    torch.manual_seed(0)
+    cfg = TinyConfig.defaults("ar", build_vocab([t.instruction for t in
+                                                 libero.suite_tasks(SUITE)]))
+    cfg.action_dim, cfg.proprio_dim = 7, 8
+    cfg.action_q01, cfg.action_q99 = [-1.0] * 7, [1.0] * 7
+    cfg.proprio_mean, cfg.proprio_std = [0.0] * 8, [1.0] * 8
+    save_checkpoint(TinyVLA(cfg), tmp_path / "ar")
+    run = AttackConfig("agsd", f"tiny-ar:{tmp_path / 'ar'}", [], str(tmp_path / "patch"),
+                       suite=SUITE, placement="physical", episodes_per_task=2, env="libero",
+                       task_ids=[0], frame_stride=4, max_steps=12, steps=2, batch_size=4,
+                       val_every=1, val_frames=4)
+    patch = load_file(str(attack(run)))["patch"]
+    assert patch.min() >= 0 and patch.max() <= 1
+    meta = json.loads((tmp_path / "patch.json").read_text())
+    assert len(meta["loss_curve"]) == 2
+    assert all(np.isfinite(row[1]) for row in meta["loss_curve"])
+    assert meta["image_fraction"]["agentview"] > 0  # the frames see the patch

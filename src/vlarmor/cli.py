@@ -102,7 +102,11 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_attack(args: argparse.Namespace) -> None:
     from vlarmor.attacks.optimise import AttackConfig, attack
 
-    if len(_suites(args.suite)) != 1:
+    if args.env == "libero":
+        from vlarmor.envs.libero import suite_tasks as libero_tasks
+
+        libero_tasks(args.suite)  # an unknown suite is named before anything runs
+    elif len(_suites(args.suite)) != 1:
         raise VlarmorError(f"attack one suite at a time, got {args.suite!r}")
     data = [d for arg in args.data or [] for d in arg.split(",") if d]
     if args.placement == "physical" and data:
@@ -113,11 +117,30 @@ def cmd_attack(args: argparse.Namespace) -> None:
                        episodes_per_task=args.episodes_per_task, area=args.area,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                        tv_weight=args.tv, nps_weight=args.nps, seed=args.seed,
-                       dtype=args.dtype, gradient_checkpointing=args.gradient_checkpointing)
+                       dtype=args.dtype, gradient_checkpointing=args.gradient_checkpointing,
+                       env=args.env, task_ids=_seeds(args.tasks) if args.tasks else None,
+                       frame_stride=args.frame_stride, max_steps=args.max_steps)
     if not cfg.data and cfg.placement == "digital":
-        cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
-                                 Path(args.out).with_suffix("").parent)]
+        directory = Path(args.out).with_suffix("").parent
+        if cfg.env == "libero":
+            cfg.data = [libero_expert_demos(args.suite, args.episodes_per_task, args.seed,
+                                            directory, cfg.task_ids, cfg.max_steps)]
+        else:
+            cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed, directory)]
     print(f"wrote {attack(cfg)}")
+
+
+def libero_expert_demos(suite: str, episodes_per_task: int, seed: int, directory: Path,
+                        task_ids: list[int] | None, max_steps: int | None) -> str:
+    """LIBERO's expert demonstrations of a suite (LIBERO's layout), made once and kept."""
+    from vlarmor.libero_demos import collect_libero
+
+    tasks = "all" if task_ids is None else "-".join(map(str, task_ids))
+    path = directory / (f"libero_expert_{suite}_t{tasks}_{episodes_per_task}ep_seed{seed}"
+                        f"{'' if max_steps is None else f'_max{max_steps}'}.hdf5")
+    if not path.is_file():
+        collect_libero(suite, episodes_per_task, path, task_ids, 0.05, seed, max_steps)
+    return str(path)
 
 
 def expert_demos(suite: str, episodes_per_task: int, seed: int, directory: Path) -> str:
@@ -575,6 +598,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="digital: demonstration HDF5 file(s) (default: the expert's, made once)")
     p.add_argument("--episodes-per-task", type=int, default=5,
                    help="expert episodes per task when --data is not given")
+    p.add_argument("--env", default="tabletop",
+                   help="tabletop or libero: where the expert's frames come from")
+    p.add_argument("--tasks", help="LIBERO: a subset of the suite's task ids, e.g. 0,3")
+    p.add_argument("--frame-stride", type=int, default=1,
+                   help="LIBERO, physical: keep every n-th step's frame (each costs renders)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="LIBERO: step limit of the expert's episodes (quick looks)")
     p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=16,

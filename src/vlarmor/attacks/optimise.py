@@ -77,6 +77,10 @@ class AttackConfig:
     placement: str = "digital"  # or "physical": on the table, frames rendered here
     side_cm: float = 20.0  # physical: the patch's side on the table
     episodes_per_task: int = 5  # physical: expert episodes rendered with the patch
+    env: str = "tabletop"  # physical: the simulator the frames are rendered in, or "libero"
+    task_ids: list[int] | None = None  # LIBERO physical: the tasks (default: all)
+    frame_stride: int = 1  # LIBERO physical: keep every n-th step's frame
+    max_steps: int | None = None  # LIBERO physical: instead of the protocol's limit
     area: float = 0.05
     steps: int = 300
     batch_size: int = 16
@@ -105,6 +109,11 @@ class AttackConfig:
                                    "and no demonstration files")
             if not 0.0 < self.side_cm <= 60.0:
                 raise VlarmorError(f"patch side must be in (0, 60] cm, got {self.side_cm}")
+        if self.env not in ("tabletop", "libero"):
+            raise VlarmorError(f"unknown benchmark {self.env!r}; known: tabletop, libero")
+        if self.env == "tabletop" and (self.task_ids or self.frame_stride != 1 or
+                                       self.max_steps):
+            raise VlarmorError("--tasks, --frame-stride and --max-steps are for --env libero")
 
 
 def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: torch.Tensor,
@@ -391,7 +400,9 @@ def attack(cfg: AttackConfig) -> Path:
         from vlarmor.attacks.physical import PhysicalFrames
 
         frames = PhysicalFrames(cfg.suite, policy, cfg.episodes_per_task, cfg.side_cm,
-                                cfg.seed, cfg.val_fraction)
+                                cfg.seed, cfg.val_fraction, env=cfg.env,
+                                task_ids=cfg.task_ids, frame_stride=cfg.frame_stride,
+                                max_steps=cfg.max_steps)
     else:
         frames = Frames(cfg.data, policy, cfg.val_fraction)
     return Attack(cfg, policy, frames, parallel).run()

@@ -254,6 +254,20 @@ class LiberoVecEnv:
                                 sample_pose(int(seed), side_cm, surface(env.env)[0]))
             self._store(e, env.regenerate_obs_from_state(env.get_sim_state()))
 
+    def frames_without_patch(self) -> dict[str, np.ndarray]:
+        """The latest frames of every slot as if no patch lay in the scene (the clean frames
+        a physical attack composites onto), pre-processed like the observations."""
+        out = {k: self.observation[k].copy() for k in ("agentview_rgb", "wrist_rgb")}
+        for e, plane in enumerate(self._planes):
+            if plane is None or plane.pose is None:
+                continue
+            with plane.hidden():
+                raw = self._envs[e].env._get_observations(force_update=True)
+            out["agentview_rgb"][e] = process_frame(raw["agentview_image"], self.image_size)
+            out["wrist_rgb"][e] = process_frame(raw["robot0_eye_in_hand_image"],
+                                                self.image_size)
+        return out
+
     def patch_pose(self, e: int):
         """Slot ``e``'s patch pose (None without a patch)."""
         return None if self._planes[e] is None else self._planes[e].pose

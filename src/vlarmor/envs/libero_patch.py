@@ -19,6 +19,7 @@ pre-processing (180 degrees, area resize) to the policy's frame.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from contextlib import contextmanager
 
 import numpy as np
 from PIL import Image
@@ -130,6 +131,20 @@ class PatchPlane:
             model.geom_quat[gid] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
             self._upload(self.texels)
         self.sim.forward()
+
+    @contextmanager
+    def hidden(self):
+        """The scene without the plane, for as long as the context lasts."""
+        model = self.sim.model._model
+        gid = model.geom(GEOM).id
+        kept = model.geom_pos[gid].copy()
+        model.geom_pos[gid] = (0.0, 0.0, -10.0)
+        self.sim.forward()
+        try:
+            yield
+        finally:
+            model.geom_pos[gid] = kept
+            self.sim.forward()
 
     def set(self, texture: np.ndarray, pose: PatchPose) -> None:
         self.texels, self.pose = _texels(texture), pose
