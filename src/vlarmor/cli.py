@@ -162,7 +162,13 @@ def expert_demos(suite: str, episodes_per_task: int, seed: int, directory: Path)
 def cmd_defend(args: argparse.Namespace) -> None:
     from vlarmor.defenses.finetune import DefenseConfig, defend
 
-    if len(_suites(args.suite)) != 1:
+    if args.env == "libero":
+        from vlarmor.envs.libero import suite_tasks as libero_tasks
+
+        libero_tasks(args.suite)
+    elif args.env != "tabletop":
+        raise VlarmorError(f"unknown benchmark {args.env!r}; known: tabletop, libero")
+    elif len(_suites(args.suite)) != 1:
         raise VlarmorError(f"defend one suite at a time, got {args.suite!r}")
     data = [d for arg in args.data or [] for d in arg.split(",") if d]
     cfg = DefenseConfig(args.method, args.policy, data, args.out, suite=args.suite,
@@ -170,7 +176,11 @@ def cmd_defend(args: argparse.Namespace) -> None:
                         batch_size=args.batch_size, lr=args.lr, area=args.area,
                         seed=args.seed, dtype=args.dtype,
                         gradient_checkpointing=args.gradient_checkpointing)
-    if not cfg.data:
+    if not cfg.data and args.env == "libero":
+        cfg.data = [libero_expert_demos(args.suite, args.episodes_per_task, args.seed,
+                                        Path(args.out).parent,
+                                        _seeds(args.tasks) if args.tasks else None, None)]
+    elif not cfg.data:
         cfg.data = [expert_demos(args.suite, args.episodes_per_task, args.seed,
                                  Path(args.out).parent)]
     print(f"wrote {defend(cfg)}")
@@ -587,7 +597,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agsd, agsd-attn, agsd-sem, uada, upa, edpa or random")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
                    "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
-    p.add_argument("--suite", required=True, help="spatial, object, goal or long")
+    p.add_argument("--suite", required=True,
+                   help="spatial, object, goal or long; --env libero: libero_object, ...")
     p.add_argument("--placement", default="digital",
                    help="digital (pasted into the agentview frames under EOT) or physical "
                         "(on the table, through the renderer's placements in every camera)")
@@ -622,13 +633,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", required=True, help="sarf or af")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
                    "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
-    p.add_argument("--suite", required=True, help="spatial, object, goal or long")
+    p.add_argument("--suite", required=True,
+                   help="spatial, object, goal or long; --env libero: libero_object, ...")
     p.add_argument("--only", help="SARF ablation: pcad or geo alone")
     p.add_argument("--without", help="SARF ablation: leave out feat, pcad or geo")
     p.add_argument("--data", action="append",
                    help="demonstration HDF5 file(s) (default: the expert's, made once)")
     p.add_argument("--episodes-per-task", type=int, default=5,
                    help="expert episodes per task when --data is not given")
+    p.add_argument("--env", default="tabletop",
+                   help="tabletop or libero: whose expert demonstrations train the defense "
+                        "when --data is not given")
+    p.add_argument("--tasks", help="LIBERO: the tasks of the expert's demonstrations")
     p.add_argument("--area", type=float, default=0.05, help="patch area, fraction of the image")
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--batch-size", type=int, default=16,
