@@ -1,0 +1,150 @@
+"""LIBERO evidence (issue 6's second bar): a tiny-ar trained here on the LIBERO expert's
+demonstrations, its clean success per task, FR under a digital AGSD patch (5% of the image)
+and, after SARF, FR under an AGSD patch re-optimised against the defended policy (adaptive)
+and clean. Not named libero.py: that name would hide the libero package.
+
+Stages, each resumable from its output under ``--workdir`` (a killed run started again
+with the same command loses nothing): the expert's demonstrations (one file per task),
+``vlarmor train``, the clean evaluation, the AGSD attack, its evaluation, ``vlarmor defend
+--method sarf``, the adaptive attack, and the defended policy's two evaluations. Every
+evaluation runs the protocol's step limit, ``--episodes-per-task`` trials per task from the
+official initial states, seed 0. Writes ``benchmarks/results/libero_policy.json``.
+
+    python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _record import record  # noqa: E402
+
+from vlarmor.attacks.optimise import AttackConfig, attack  # noqa: E402
+from vlarmor.cli import load_patch_image  # noqa: E402
+from vlarmor.defenses.finetune import DefenseConfig, defend  # noqa: E402
+from vlarmor.evaluate import EvalConfig, evaluate  # noqa: E402
+from vlarmor.evaluate.rollout import texture_digest  # noqa: E402
+from vlarmor.libero_demos import collect_libero  # noqa: E402
+from vlarmor.policies import load_policy  # noqa: E402
+from vlarmor.train import TrainConfig, train  # noqa: E402
+
+MINUTES: dict[str, float] = {}  # this run's share of each stage (less, when it resumed)
+
+
+def timed(name: str, fn, *args):
+    t0 = time.time()
+    print(f"[libero_policy] {name}", file=sys.stderr, flush=True)
+    out = fn(*args)
+    MINUTES[name] = round((time.time() - t0) / 60, 2)
+    return out
+
+
+def demonstrations(args, work: Path) -> list[str]:
+    paths = []
+    for t in args.task_ids:
+        path = work / f"demos_task{t}.hdf5"
+        if not path.is_file():
+            summary = collect_libero(args.suite, args.demos_per_task, path, [t], args.noise,
+                                     seed=0)
+            print(f"[libero_policy] task {t}: {summary}", file=sys.stderr, flush=True)
+        paths.append(str(path))
+    return paths
+
+
+def train_policy(args, work: Path, demos: list[str]) -> str:
+    out = work / "tiny-ar"
+    if not (out / "model.safetensors").is_file():
+        train(TrainConfig("tiny-ar", demos, str(out), steps=args.train_steps, lr=1e-3))
+    return f"tiny-ar:{out}"
+
+
+def evaluation(args, work: Path, name: str, policy: str, patch: Path | None) -> dict:
+    texture = None if patch is None else load_patch_image(str(patch))
+    cfg = EvalConfig(policy, args.suite, args.episodes_per_task, [0], num_envs=args.num_envs,
+                     condition="clean" if patch is None else "agsd",
+                     patch_sha256="" if texture is None else texture_digest(texture),
+                     env="libero", task_ids=args.task_ids, workers=args.workers)
+    if args.workers:
+        from vlarmor.evaluate.distributed import RemotePolicy, connect
+
+        loaded = RemotePolicy(connect(None, args.workers), policy, args.suite)
+    else:
+        loaded = load_policy(policy, args.suite)
+    r = timed(f"eval_{name}", evaluate, cfg, loaded, work / f"eval_{name}", False, texture)
+    if args.workers:
+        loaded.close()
+    return r
+
+
+def agsd(args, work: Path, name: str, policy: str, demos: list[str]) -> Path:
+    out = work / f"agsd_{name}"
+    path = out.with_suffix(".safetensors")
+    if not path.is_file():
+        attack(AttackConfig("agsd", policy, demos, str(out), suite=args.suite, area=0.05,
+                            steps=args.attack_steps))
+    return path
+
+
+def sarf(args, work: Path, policy: str, demos: list[str]) -> str:
+    out = work / "sarf"
+    if not (out / "model.safetensors").is_file():
+        defend(DefenseConfig("sarf", policy, demos, str(out), suite=args.suite))
+    return f"tiny-ar:{out}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", default="libero_object")
+    parser.add_argument("--tasks", default="0,3",
+                        help="the expert succeeds on every episode of these (libero.json)")
+    parser.add_argument("--demos-per-task", type=int, default=50)
+    parser.add_argument("--noise", type=float, default=0.05,
+                        help="std of the expert's executed-translation noise")
+    parser.add_argument("--train-steps", type=int, default=2900)
+    parser.add_argument("--attack-steps", type=int, default=300)
+    parser.add_argument("--episodes-per-task", type=int, default=20)
+    parser.add_argument("--num-envs", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--workdir", default="runs/benchmarks/libero_policy")
+    args = parser.parse_args()
+    args.task_ids = [int(t) for t in args.tasks.split(",")]
+    work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
+    work.mkdir(parents=True, exist_ok=True)
+
+    demos = timed("demonstrations", demonstrations, args, work)
+    original = timed("train", train_policy, args, work, demos)
+    clean = evaluation(args, work, "clean", original, None)
+    patch = timed("attack_original", agsd, args, work, "original", original, demos)
+    attacked = evaluation(args, work, "agsd", original, patch)
+    defended = timed("defend", sarf, args, work, original, demos)
+    adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
+    adaptive = evaluation(args, work, "sarf_agsd_adaptive", defended, adaptive_patch)
+    defended_clean = evaluation(args, work, "sarf_clean", defended, None)
+
+    def success(r: dict) -> dict:
+        return {t: round(1 - fr, 4) for t, fr in r["tasks"].items()}
+
+    record("libero_policy", {
+        "clean_success_per_task": success(clean),
+        "fr_clean": clean["fr_mean"], "fr_agsd": attacked["fr_mean"],
+        "fr_sarf_agsd_adaptive": adaptive["fr_mean"], "fr_sarf_clean": defended_clean["fr_mean"],
+        "episodes": {"clean": clean["episodes"], "agsd": attacked["episodes"],
+                     "sarf_agsd_adaptive": adaptive["episodes"],
+                     "sarf_clean": defended_clean["episodes"]},
+    }, {
+        "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
+        "expert_noise": args.noise, "train_steps": args.train_steps,
+        "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
+        "episodes_per_task": args.episodes_per_task, "seeds": [0],
+        "minutes_this_run": MINUTES, "workdir": str(work),
+        "results": {"clean": clean, "agsd": attacked, "sarf_agsd_adaptive": adaptive,
+                    "sarf_clean": defended_clean},
+    })
+
+
+if __name__ == "__main__":
+    main()
