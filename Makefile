@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	# The CPU build of torch first, so that nothing else pulls a CUDA build.
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev,libero,ray]'
+	$(BIN)/pip install --quiet -e '.[dev,libero,distributed]'
 	touch $(STAMP)
 
 $(HF_STAMP): pyproject.toml

@@ -24,7 +24,7 @@ def require_ray():
     try:
         import ray
     except ImportError:
-        raise VlarmorError("--workers needs Ray: pip install 'vlarmor[ray]'") from None
+        raise VlarmorError("--workers needs Ray: pip install 'vlarmor[distributed]'") from None
     return ray
 
 
