@@ -55,3 +55,20 @@ def test_a_ray_address_without_workers_is_refused(capsys):
     assert main(["evaluate", "--policy", "tiny-ar", "--suite", "object",
                  "--ray-address", "auto"]) != 0
     assert "--ray-address is for --workers" in capsys.readouterr().err
+
+
+def test_a_cluster_too_small_for_the_workers_is_refused(monkeypatch):
+    from vlarmor.errors import VlarmorError
+    from vlarmor.evaluate import distributed
+
+    class TwoCpuCluster:
+        def is_initialized(self):
+            return True
+
+        def cluster_resources(self):
+            return {"CPU": 2.0}
+
+    monkeypatch.setattr(distributed, "require_ray", TwoCpuCluster)
+    assert distributed.connect("ray://head:10001", 1) is not None
+    with pytest.raises(VlarmorError, match="2 CPUs; 2 simulator workers"):
+        distributed.connect("ray://head:10001", 2)
