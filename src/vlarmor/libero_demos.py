@@ -69,6 +69,14 @@ def _record(ep: LiberoEpisode, raw: dict, sim_state: np.ndarray) -> None:
         ep.steps.setdefault(key, []).append(np.asarray(value))
 
 
+def with_noise(actions: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """One slot's expert command [1, 7] with Gaussian noise of std ``noise`` on the
+    translation, clipped to the action range (what is executed; the label stays clean)."""
+    out = actions.copy()
+    out[:, :3] = np.clip(out[:, :3] + rng.normal(0, noise, 3), -1, 1)
+    return out
+
+
 def run_libero_expert(suite: str, episodes_per_task: int, task_ids: list[int] | None = None,
                       noise: float = 0.0, seed: int = 0, max_steps: int | None = None
                       ) -> list[LiberoEpisode]:
@@ -98,8 +106,7 @@ def run_libero_expert(suite: str, episodes_per_task: int, task_ids: list[int] | 
                 while not (term[0] or trunc[0]):
                     _record(ep, env.raw[0], env.sim_state(0))
                     label = expert.act([0])
-                    action = label.copy()
-                    action[:, :3] = np.clip(action[:, :3] + rng.normal(0, noise, 3), -1, 1)
+                    action = with_noise(label, rng, noise)
                     ep.steps.setdefault("expert_actions", []).append(label[0])
                     ep.steps.setdefault("actions", []).append(action[0])
                     _, _, term, trunc, _ = env.step(action)

@@ -97,6 +97,7 @@ def libero_episodes(suite: str, cameras: tuple[str, ...], image_size: int,
     its placements take three renders more than the step itself)."""
     from vlarmor.envs.libero import LiberoExpert, LiberoVecEnv
     from vlarmor.envs.libero import suite_tasks as libero_tasks
+    from vlarmor.libero_demos import with_noise
 
     tasks = libero_tasks(suite)
     ids = list(range(len(tasks))) if task_ids is None else task_ids
@@ -118,8 +119,7 @@ def libero_episodes(suite: str, cameras: tuple[str, ...], image_size: int,
                         _record(ep, cameras, env.frames_without_patch(), env.placements,
                                 env.observation["joint_states"][0].copy(), 0)
                     label = expert.act([0])
-                    action = label.copy()
-                    action[:, :3] = np.clip(action[:, :3] + rng.normal(0, noise, 3), -1, 1)
+                    action = with_noise(label, rng, noise)
                     ep["labels"].append(label[0].astype(np.float32))
                     _, _, term, trunc, _ = env.step(action)
                 episodes.append(ep)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from contextlib import contextmanager
 
+import mujoco
 import numpy as np
 from PIL import Image
 
@@ -102,8 +103,6 @@ class PatchPlane:
         return self.env.env.sim
 
     def _upload(self, texels: np.ndarray) -> None:
-        import mujoco
-
         model = self.sim.model._model
         tid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, TEXTURE)
         start = model.tex_adr[tid]
@@ -150,17 +149,12 @@ class PatchPlane:
         self.texels, self.pose = _texels(texture), pose
         self.apply()
 
-    def clear(self) -> None:
-        self.texels = self.pose = None
-        self.apply()
-
     def placement(self, camera: str, render_size: int, size: int) -> tuple[np.ndarray, ...]:
         """Where the plane is seen by ``camera`` in the latest state, in the policy's frame
         (rotated by 180 degrees and area-resized from ``render_size`` to ``size``): mask
         [size, size] bool, uv [size, size, 2], shade [size, size]."""
         if self.pose is None:
-            z = np.zeros((size, size), np.float32)
-            return z.astype(bool), np.zeros((size, size, 2), np.float32), z
+            return _nowhere(size)
         sim = self.sim
         self._upload(code_texture())
         try:
@@ -169,8 +163,6 @@ class PatchPlane:
         finally:
             self._upload(self.texels)
         gid = sim.model._model.geom(GEOM).id
-        import mujoco
-
         seen = (seg[..., 0] == mujoco.mjtObj.mjOBJ_GEOM) & (seg[..., 1] == gid)
         blue = np.maximum(rgb[..., 2], 1.0)
         maps = [seen.astype(np.float32), rgb[..., 0] / blue * seen, rgb[..., 1] / blue * seen,
@@ -180,6 +172,12 @@ class PatchPlane:
         w = np.maximum(cover, 1e-6)
         uv = np.stack([small[1] / w, small[2] / w], -1).clip(0, 1)
         return cover >= 0.5, uv.astype(np.float32), (small[3] / w).astype(np.float32)
+
+
+def _nowhere(size: int) -> tuple[np.ndarray, ...]:
+    """The placement of a patch seen nowhere: an empty mask, zero uv and shade."""
+    return (np.zeros((size, size), bool), np.zeros((size, size, 2), np.float32),
+            np.zeros((size, size), np.float32))
 
 
 def _area_resize(m: np.ndarray, size: int) -> np.ndarray:
@@ -194,9 +192,8 @@ def placements(planes: list[PatchPlane | None], cameras: dict[str, str], render_
     """Per camera (vlarmor name -> MuJoCo camera), the placements of every slot's plane."""
     out = {}
     for name, camera in cameras.items():
-        parts = [p.placement(camera, render_size, size) if p is not None else
-                 (np.zeros((size, size), bool), np.zeros((size, size, 2), np.float32),
-                  np.zeros((size, size), np.float32)) for p in planes]
+        parts = [_nowhere(size) if p is None else p.placement(camera, render_size, size)
+                 for p in planes]
         out[name] = Placement(np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]),
                               np.stack([p[2] for p in parts]))
     return out

@@ -86,7 +86,8 @@ class RayVecEnv:
         actor = ray.remote(num_cpus=1)(SimWorker)
         self.workers = [actor.remote(make_env, n) for n in sizes]
         self.instructions = [""] * num_envs
-        self._obs: list[dict] = [{} for _ in sizes]
+        self._obs: list[dict] = [{} for _ in sizes]  # each worker's latest observation
+        self.observation: dict[str, np.ndarray] = {}
 
     def _select(self, env_ids: Sequence[int], *columns: Sequence) -> dict[int, list[tuple]]:
         """{worker: [(the slot's index in that worker, *its column values)]}."""
@@ -96,9 +97,11 @@ class RayVecEnv:
             out.setdefault(w, []).append((int(e - self.starts[w]), *rest))
         return out
 
-    @property
-    def observation(self) -> dict[str, np.ndarray]:
-        return {k: np.concatenate([o[k] for o in self._obs]) for k in self._obs[0]}
+    def _gather(self) -> None:
+        """All slots' observation from the workers', once per update (not per read)."""
+        if all(self._obs):
+            self.observation = {k: np.concatenate([o[k] for o in self._obs])
+                                for k in self._obs[0]}
 
     def reset_envs(self, env_ids, task_ids, init_state_ids, seeds) -> None:
         groups = self._select(env_ids, task_ids, init_state_ids, seeds)
@@ -108,6 +111,7 @@ class RayVecEnv:
                                           strict=True):
             self._obs[w] = obs
             self.instructions[self.starts[w]:self.starts[w + 1]] = instructions
+        self._gather()
 
     def step(self, actions: np.ndarray):
         actions = np.asarray(actions, np.float64)
@@ -117,6 +121,7 @@ class RayVecEnv:
         parts = self.ray.get([w.step.remote(actions[a:b]) for w, a, b in
                               zip(self.workers, self.starts[:-1], self.starts[1:], strict=True)])
         self._obs = [p[0] for p in parts]
+        self._gather()
         term, trunc, steps = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
         return self.observation, np.zeros(self.num_envs), term, trunc, {"steps": steps}
 
@@ -127,6 +132,7 @@ class RayVecEnv:
                  for w, rows in groups.items()}
         for w, obs in zip(calls, self.ray.get(list(calls.values())), strict=True):
             self._obs[w] = obs
+        self._gather()
 
     def close(self) -> None:
         self.ray.get([w.close.remote() for w in self.workers])
