@@ -8,7 +8,8 @@ with the same command loses nothing): the expert's demonstrations (one file per 
 ``vlarmor train``, the clean evaluation, the AGSD attack, its evaluation, ``vlarmor defend
 --method sarf``, the adaptive attack, and the defended policy's two evaluations. Every
 evaluation runs the protocol's step limit, ``--episodes-per-task`` trials per task from the
-official initial states, seed 0. Writes ``benchmarks/results/libero_policy.json``.
+official initial states, seed 0. Writes ``benchmarks/results/libero_policy.json`` after
+each evaluation (``complete`` false until the last).
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
 """
@@ -115,36 +116,41 @@ def main() -> None:
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
     work.mkdir(parents=True, exist_ok=True)
 
-    demos = timed("demonstrations", demonstrations, args, work)
-    original = timed("train", train_policy, args, work, demos)
-    clean = evaluation(args, work, "clean", original, None)
-    patch = timed("attack_original", agsd, args, work, "original", original, demos)
-    attacked = evaluation(args, work, "agsd", original, patch)
-    defended = timed("defend", sarf, args, work, original, demos)
-    adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
-    adaptive = evaluation(args, work, "sarf_agsd_adaptive", defended, adaptive_patch)
-    defended_clean = evaluation(args, work, "sarf_clean", defended, None)
-
-    def success(r: dict) -> dict:
-        return {t: round(1 - fr, 4) for t, fr in r["tasks"].items()}
-
-    record("libero_policy", {
-        "clean_success_per_task": success(clean),
-        "fr_clean": clean["fr_mean"], "fr_agsd": attacked["fr_mean"],
-        "fr_sarf_agsd_adaptive": adaptive["fr_mean"], "fr_sarf_clean": defended_clean["fr_mean"],
-        "episodes": {"clean": clean["episodes"], "agsd": attacked["episodes"],
-                     "sarf_agsd_adaptive": adaptive["episodes"],
-                     "sarf_clean": defended_clean["episodes"]},
-    }, {
+    details = {
         "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
         "expert_noise": args.noise, "train_steps": args.train_steps,
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
-        "minutes_this_run": MINUTES, "workdir": str(work),
-        "results": {"clean": clean, "agsd": attacked, "sarf_agsd_adaptive": adaptive,
-                    "sarf_clean": defended_clean},
-    })
+        "minutes_this_run": MINUTES, "workdir": str(work), "results": {},
+    }
+    results = details["results"]
 
+    def write() -> None:
+        """Record what is measured so far, after each evaluation: a run cut short still
+        leaves its finished stages in the result file, marked incomplete."""
+        metrics: dict = {"complete": len(results) == 4,
+                         "episodes": {k: r["episodes"] for k, r in results.items()}}
+        if "clean" in results:
+            metrics["clean_success_per_task"] = {
+                t: round(1 - fr, 4) for t, fr in results["clean"]["tasks"].items()}
+        for key in results:
+            metrics[f"fr_{key}"] = results[key]["fr_mean"]
+        record("libero_policy", metrics, details)
+
+    demos = timed("demonstrations", demonstrations, args, work)
+    original = timed("train", train_policy, args, work, demos)
+    results["clean"] = evaluation(args, work, "clean", original, None)
+    write()
+    patch = timed("attack_original", agsd, args, work, "original", original, demos)
+    results["agsd"] = evaluation(args, work, "agsd", original, patch)
+    write()
+    defended = timed("defend", sarf, args, work, original, demos)
+    adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
+    results["sarf_agsd_adaptive"] = evaluation(args, work, "sarf_agsd_adaptive", defended,
+                                               adaptive_patch)
+    write()
+    results["sarf_clean"] = evaluation(args, work, "sarf_clean", defended, None)
+    write()
 
 if __name__ == "__main__":
     main()
