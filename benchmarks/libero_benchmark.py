@@ -4,8 +4,8 @@ path, and that name would hide the libero package.
 
 Trial k of each task starts from the suite's initial state k, after the protocol's 10 wait
 steps, with the protocol's step limit; success is the environment's own done flag. Writes
-``benchmarks/results/libero.json`` (``expert_success``; the policy, attack and Ray metrics of
-the same file come with the later parts of the LIBERO issue).
+``benchmarks/results/libero.json`` (``expert_success``; a tiny-ar trained on the expert's
+demonstrations is measured by ``libero_policy.py``, Ray by ``ray_eval.py``).
 
     python benchmarks/libero_benchmark.py --suites libero_object,libero_spatial \
         --episodes-per-task 5

@@ -84,6 +84,34 @@ def test_an_initial_state_restores_the_same_episode_and_steps():
         env.close()
 
 
+def test_object_boxes_and_the_experts_grasp_below_a_tall_objects_top():
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=2)
+    try:
+        env.reset_envs([0], [2], [0], [0])  # the salad dressing, a 15 cm bottle
+        boxes = env.object_boxes(0)
+        assert {"salad_dressing_1", "basket_1"} <= set(boxes)
+        lo, hi = boxes["salad_dressing_1"]
+        pos = env.raw[0]["salad_dressing_1_pos"]
+        assert np.all(lo < pos) and np.all(pos < hi) and hi[2] - lo[2] > 0.1
+        expert = libero.LiberoExpert(env)
+        expert.reset([0])
+        # the fingertips stop TOP_DEPTH below the top, not at the centre where the palm
+        # would land on the cap
+        assert pos[2] + expert.grasp[0][2] == pytest.approx(hi[2] - expert.TOP_DEPTH)
+    finally:
+        env.close()
+
+
+def test_the_grasp_moves_along_the_object_away_from_a_tall_neighbour():
+    pos, lo, hi = np.zeros(3), np.array([-0.04, -0.02, -0.01]), np.array([0.04, 0.02, 0.01])
+    assert libero.clearest_grasp_x(pos, lo, hi, 0.0, []) == 0.0
+    tall = (np.array([0.03, -0.12, -0.01]), np.array([0.09, -0.06, 0.08]))  # under the palm
+    x = libero.clearest_grasp_x(pos, lo, hi, 0.0, [tall])
+    assert -0.025 <= x < 0.0  # towards -x, still on the object
+    low = (tall[0], np.array([0.09, -0.06, 0.01]))  # below the palm and the fingertips
+    assert libero.clearest_grasp_x(pos, lo, hi, 0.03, [low]) == 0.0
+
+
 def _cfg(**kw):
     return EvalConfig("open-gripper", SUITE, episodes_per_task=1, seeds=[0, 1], num_envs=2,
                       env="libero", max_steps=3, task_ids=[0, 1], **kw)

@@ -286,6 +286,36 @@ class LiberoVecEnv:
         """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""
         return self._envs[e].sim.get_state().flatten()
 
+    def object_boxes(self, e: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """World-aligned boxes (low and high corners) around the colliding geoms of every
+        object slot ``e`` observes (the ``NAME_pos`` keys): the expert's privileged shapes."""
+        import mujoco
+
+        sim = self._envs[e].sim
+        m, d = sim.model._model, sim.data._data
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        boxes = {}
+        for key in self.raw[e]:
+            name = key.removesuffix("_pos")
+            if not key.endswith("_pos") or "_to_" in key or name.startswith("robot0"):
+                continue
+            root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name + "_main")
+            if root < 0:
+                root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if root < 0:
+                continue
+            inside = np.zeros(m.nbody, bool)
+            for b in range(m.nbody):  # the body and its descendants (parents come first)
+                inside[b] = b == root or (b > 0 and inside[m.body_parentid[b]])
+            pts = [d.geom_xpos[g] + (m.geom_aabb[g][:3] + m.geom_aabb[g][3:] * corners)
+                   @ d.geom_xmat[g].reshape(3, 3).T
+                   for g in range(m.ngeom)
+                   if inside[m.geom_bodyid[g]] and m.geom_contype[g] | m.geom_conaffinity[g]]
+            if pts:
+                pts = np.concatenate(pts)
+                boxes[name] = (pts.min(0), pts.max(0))
+        return boxes
+
     def goal(self, e: int) -> list:
         """The BDDL goal of slot ``e``'s task: [[predicate, object, target], ...]."""
         return self._envs[e].env.parsed_problem["goal_state"]
@@ -304,17 +334,55 @@ class LiberoVecEnv:
 GRASP_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "done")
 
 
+# the Panda hand's colliding parts around its grasp point (x across the fingers, y along
+# their closing axis, the height of their lowest point): from the gripper's collision geoms
+PALM = ((-0.03, 0.039), (-0.105, 0.105), 0.024)
+FINGERS = ((-0.012, 0.014), (0.032, 0.068), -0.013)
+
+
+def clearest_grasp_x(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float,
+                     others: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """Where along x to grasp an object at ``pos`` with box ``lo``..``hi`` (1.5 cm in from
+    its ends) with the grasp point at height ``z``: where the palm and the fingers overlap
+    the boxes of the ``others`` least, in the horizontal plane, counting only the boxes that
+    rise above the part's lowest point; the nearest the centre among ties."""
+    candidates = np.unique(np.r_[pos[0], np.linspace(min(lo[0] + 0.015, pos[0]),
+                                                     max(hi[0] - 0.015, pos[0]), 9)])
+
+    def overlap(x: float) -> float:
+        total = 0.0
+        for (x0, x1), (y0, y1), dz in (PALM, FINGERS):
+            for side in ((1,) if y0 < 0 else (1, -1)):  # a finger on each side
+                ys = sorted((pos[1] + side * y0, pos[1] + side * y1))
+                for b_lo, b_hi in others:
+                    if b_hi[2] <= z + dz:
+                        continue
+                    ox = min(x + x1, b_hi[0]) - max(x + x0, b_lo[0])
+                    oy = min(ys[1], b_hi[1]) - max(ys[0], b_lo[1])
+                    total += max(ox, 0.0) * max(oy, 0.0)
+        return total
+
+    return float(min((round(overlap(x), 6), abs(x - pos[0]), x) for x in candidates)[2])
+
+
 class LiberoExpert:
-    """A scripted pick-and-place expert from privileged object poses and the BDDL goal (the
-    first ``In`` / ``On`` predicate): above the object, down until the fingers stop, close,
-    lift 25 cm above where the object stood, over the target, down to 15 cm above it (into a
-    container) or 6 cm (onto something), open.
-    Bowls are taken by the rim (4 cm off their centre along the fingers' closing axis);
-    everything else from the top, at its centre. Delta commands saturate at 2.5 cm of error
-    (the controller moves at most 5 cm per step at 1)."""
+    """A scripted pick-and-place expert from privileged object poses and shapes and the BDDL
+    goal (the first ``In`` / ``On`` predicate): above the object, down until the fingers stop,
+    close, lift 25 cm above where the object stood, over the target, down to 15 cm above it
+    (into a container) or 6 cm (onto something), open.
+    Bowls are taken by the rim (4 cm off their centre along the fingers' closing axis).
+    Everything else is taken from the top: the fingertips go no lower than ``TOP_DEPTH`` below
+    the object's top (a tall bottle would otherwise meet the palm and be knocked aside), at
+    the point along the object's length (the axis across the fingers) where the hand, 21 cm
+    long along the fingers, clears the neighbouring objects best. Delta commands saturate at
+    2.5 cm of error (at 1 the controller is asked for 5 cm per step; the hand travels about
+    5 mm). The descent is slower, ``DESCENT`` at most: at full speed the hand drifts sideways
+    by a centimetre or more on the way down."""
 
     RIM = 0.04
     GAIN = 2.0 / 0.05
+    TOP_DEPTH = 0.035
+    DESCENT = 0.4
 
     def __init__(self, env: LiberoVecEnv) -> None:
         self.env = env
@@ -325,6 +393,8 @@ class LiberoExpert:
         self.base = [0.0] * n
         self.task: list[tuple[str, str]] = [("", "")] * n
         self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
+        self.grasp = [np.zeros(3)] * n  # the grasp point relative to the object's position
+        self.top = [0.0] * n  # the object's top relative to its position
 
     def reset(self, env_ids: list[int]) -> None:
         for e in env_ids:
@@ -335,7 +405,18 @@ class LiberoExpert:
             self.task[e] = (obj, target)
             self.drop[e] = 0.15 if target.endswith("_contain_region") else 0.06
             self.phase[e], self.timer[e], self.heights[e] = "approach", 0, []
-            self.base[e] = float(self.env.raw[e][obj + "_pos"][2])
+            pos = np.asarray(self.env.raw[e][obj + "_pos"], np.float64)
+            self.base[e] = float(pos[2])
+            boxes = self.env.object_boxes(e)
+            lo, hi = boxes.get(obj, (pos, pos))
+            self.top[e] = float(hi[2] - pos[2])
+            if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
+                self.grasp[e] = np.array([0.0, self.RIM, 0.0])
+            else:
+                z = max(0.0, self.top[e] - self.TOP_DEPTH)
+                others = [b for name, b in boxes.items() if name not in (obj, target)]
+                x = clearest_grasp_x(pos, lo, hi, pos[2] + z, others)
+                self.grasp[e] = np.array([x - pos[0], 0.0, z])
 
     def _target(self, obs: dict, name: str) -> np.ndarray:
         body = name.removesuffix("_contain_region")
@@ -353,16 +434,15 @@ class LiberoExpert:
         obs = self.env.raw[e]
         obj, target = self.task[e]
         eef = obs["robot0_eef_pos"]
-        o = np.array(obs[obj + "_pos"], dtype=np.float64)
+        o = np.array(obs[obj + "_pos"], dtype=np.float64) + self.grasp[e]
         g = np.array(self._target(obs, target), dtype=np.float64)
-        if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
-            o[1] += self.RIM
-            g[1] += self.RIM
+        g[:2] += self.grasp[e][:2]  # the object lands centred, not the grasp point
         phase, grip = self.phase[e], -1.0
         lift_z = self.base[e] + 0.25
         goal = eef.copy()
         if phase == "approach":
-            goal = np.array([o[0], o[1], o[2] + 0.10])
+            top = o[2] - self.grasp[e][2] + self.top[e]
+            goal = np.array([o[0], o[1], max(o[2] + 0.10, top + 0.05)])
         elif phase == "descend":
             goal = np.array([o[0], o[1], o[2]])
         elif phase in ("close", "lift", "carry", "lower"):
@@ -373,6 +453,8 @@ class LiberoExpert:
         err = goal - eef
         action = np.zeros(7)
         action[:3] = np.clip(err * self.GAIN, -1.0, 1.0)
+        if phase == "descend":
+            action[2] = max(action[2], -self.DESCENT)
         action[6] = grip
         self._advance(e, err, eef)
         return action
