@@ -146,3 +146,16 @@ def test_a_patch_must_match_its_digest(tmp_path):
     with pytest.raises(Exception, match="patch_sha256"):
         evaluate(EvalConfig("stand-in", "object", 1, [0]), _FirstFrames(), tmp_path,
                  patch=np.zeros((8, 8, 3)))
+
+
+def test_weights_digest_reads_bfloat16_weights_and_changes_with_them():
+    from vlarmor.evaluate.rollout import weights_digest
+
+    class Policy:
+        model = torch.nn.Linear(3, 2).to(torch.bfloat16)
+
+    first = weights_digest(Policy())
+    assert len(first) == 64 and weights_digest(Policy()) == first
+    with torch.no_grad():
+        Policy.model.bias[0] += 1
+    assert weights_digest(Policy()) != first
