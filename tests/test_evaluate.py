@@ -159,3 +159,11 @@ def test_weights_digest_reads_bfloat16_weights_and_changes_with_them():
     with torch.no_grad():
         Policy.model.bias[0] += 1
     assert weights_digest(Policy()) != first
+
+
+def test_libero_protocol_options_are_refused_on_the_tabletop(tmp_path, capsys):
+    from vlarmor.cli import main
+
+    assert main(["evaluate", "--policy", "tiny-ar", "--suite", "object", "--fast-render",
+                 "--episodes-per-task", "1", "--seeds", "0", "--out", str(tmp_path / "e")]) == 2
+    assert "--center-crop and --fast-render are for LIBERO" in capsys.readouterr().err

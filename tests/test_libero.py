@@ -60,6 +60,76 @@ def test_frames_are_rotated_and_resized_as_openvla_evaluates():
     assert out[-20:, -20:].mean() > 240 and out[:20, :20].mean() < 15  # now bottom-right
 
 
+def test_the_center_crop_keeps_the_central_90_percent_of_the_area():
+    frame = np.zeros((256, 256, 3), np.uint8)
+    frame[:, :8] = frame[:, -8:] = 255  # a white band at each side, 7 pixels at 224
+    frame[120:136, 120:136] = 200
+    plain = libero.process_frame(frame, 224)
+    cropped = libero.process_frame(frame, 224, center_crop=True)
+    assert cropped.shape == (224, 224, 3)
+    assert plain[:, 3].mean() > 240 and cropped[:, 3].mean() < 60  # the bands are cut away
+    np.testing.assert_allclose(cropped[112, 112], plain[112, 112], atol=3)  # the centre stays
+    # what is left of a band is the crop's 5.7 pixels in from each side, scaled by 1/0.949
+    inner = np.argmax(cropped[112, :, 0] < 128)
+    assert inner == 1 or inner == 2
+
+
+def test_fast_render_turns_off_shadows_reflections_and_multisampling():
+    xml = ('<mujoco><visual><quality shadowsize="4096"/></visual><asset>'
+           '<material name="floor" reflectance="0.8"/></asset><worldbody>'
+           '<light castshadow="true"/><light/></worldbody></mujoco>')
+    out = libero.fast_render_xml(xml)
+    assert 'offsamples="0"' in out and 'shadowsize="4096"' in out
+    assert out.count('castshadow="false"') == 2 and 'reflectance="0"' in out
+    assert 'offsamples="0"' in libero.fast_render_xml("<mujoco><worldbody/></mujoco>")
+
+
+def test_fast_render_and_the_center_crop_survive_resets_and_crop_the_placements():
+    from vlarmor.envs.libero_patch import placements
+    from vlarmor.placement import composite
+
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=3, physical_patch=True,
+                              center_crop=True, fast_render=True)
+    try:
+        for k in (0, 1):  # each reset builds the model again from its MJCF
+            env.reset_envs([0], [0], [k], [k])
+            model = env._envs[0].sim.model._model
+            assert model.vis.quality.offsamples == 0 and model.mat_reflectance.max() == 0
+            assert not model.light_castshadow.any()
+        assert env.sim_state(0).shape == libero.init_states(SUITE, 0).shape[1:]
+        texture = np.kron(np.random.default_rng(0).uniform(0, 1, (4, 4, 3)), np.ones((4, 4, 1)))
+        env.place_patch(texture, 30.0, [0], [0])  # off the frame's centre, which a crop moves
+        frame = env.observation["agentview_rgb"][0] / 255.0
+        clean = env.frames_without_patch()["agentview_rgb"][0] / 255.0
+        seen = np.abs(frame - clean).sum(-1) > 0.15  # where the rendered frame shows the patch
+
+        def overlap(mask):
+            return (mask & seen).sum() / (mask | seen).sum()
+
+        placement = env.placements["agentview"]
+        uncropped = placements(env._planes, {"agentview": "agentview"}, libero.RENDER_SIZE, 64)
+        mask = placement.mask[0]
+        # the placement is cropped as the frame is: it covers the patch the frame shows better
+        # than the uncropped one, and Eq. 1 over it is closer to the rendered frame
+        assert overlap(mask) > overlap(uncropped["agentview"].mask[0]) + 0.05
+
+        def error(p):
+            return np.abs(composite(frame[None], texture, p)[0] - frame).mean()
+
+        assert error(placement) < error(uncropped["agentview"])
+    finally:
+        env.close()
+
+
+def test_an_evaluation_records_the_protocols_options(tmp_path):
+    plain = _cfg()
+    options = _cfg(center_crop=True, fast_render=True)
+    assert plain.key() != options.key()
+    evaluate(options, OpenGripper(), tmp_path / "run", quiet=True)
+    recorded = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert recorded["center_crop"] is True and recorded["fast_render"] is True
+
+
 def test_an_initial_state_restores_the_same_episode_and_steps():
     env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=2)
     try:

@@ -247,6 +247,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
                          args.placement if args.patch else "digital", side_cm,
                          env=args.env, max_steps=args.max_steps,
                          task_ids=_seeds(args.tasks) if args.tasks else None,
+                         center_crop=args.center_crop, fast_render=args.fast_render,
                          workers=args.workers)
         out = None
         if args.out:
@@ -577,6 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", help="a subset of the suite's task ids, e.g. 0,3")
     p.add_argument("--max-steps", type=int, default=None,
                    help="LIBERO: step limit instead of the protocol's (quick looks)")
+    p.add_argument("--center-crop", action="store_true",
+                   help="LIBERO: OpenVLA's center crop (90%% of the area) of every frame, for "
+                        "policies trained with random-crop augmentation")
+    p.add_argument("--fast-render", action="store_true",
+                   help="LIBERO: render without shadows, reflections or multisampling "
+                        "(faster on a CPU; recorded in the run's configuration)")
     p.add_argument("--out", help="run directory (default: runs/evaluate/<policy>_<suite>_...)")
     p.add_argument("--json", action="store_true", help="one JSON object per suite")
     p.add_argument("--patch", help="a patch (.safetensors from `vlarmor attack`, or a PNG)")

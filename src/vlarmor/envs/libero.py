@@ -9,6 +9,11 @@ starts from the suite's initial state k; success when the environment reports do
 evaluation does the JPEG round trip and the resize with TensorFlow; here PIL does them (the
 same codec family and filter, not bit-identical pixels).
 
+Two options of the protocol, off by default and recorded in a run's configuration when used:
+``center_crop``, OpenVLA's crop to the central 90% of the area resized back (for policies
+trained with random-crop augmentation), and ``fast_render``, MuJoCo without shadows,
+reflections or multisampling (faster on a CPU; the frames differ).
+
 Observations use vlarmor's keys: ``agentview_rgb`` and ``wrist_rgb`` (uint8), and
 ``joint_states``, OFT's 8-dim LIBERO state (end-effector position, its orientation as an axis
 and angle, the two gripper finger positions). Actions are LIBERO's 7-dim delta end-effector
@@ -20,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import io
 import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cache
 
@@ -35,6 +41,7 @@ WAIT_STEPS = 10
 NOOP = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 RENDER_SIZE = 256
 INIT_STATES_PER_TASK = 50
+CENTER_CROP_AREA = 0.9
 
 
 def require_libero() -> None:
@@ -124,8 +131,18 @@ def init_states(suite: str, task_id: int) -> np.ndarray:
     return np.asarray(states)
 
 
-def process_frame(frame: np.ndarray, size: int) -> np.ndarray:
-    """OpenVLA's LIBERO pre-processing of one rendered frame: 180 degrees, JPEG, Lanczos."""
+def crop_center(img: Image.Image) -> Image.Image:
+    """OpenVLA's center crop: the central ``CENTER_CROP_AREA`` of the area, resized back to
+    the image's size (bilinear, as its ``crop_and_resize``)."""
+    w, h = img.size
+    side = np.sqrt(CENTER_CROP_AREA)
+    box = ((1 - side) / 2 * w, (1 - side) / 2 * h, (1 + side) / 2 * w, (1 + side) / 2 * h)
+    return img.resize((w, h), Image.Resampling.BILINEAR, box=box)
+
+
+def process_frame(frame: np.ndarray, size: int, center_crop: bool = False) -> np.ndarray:
+    """OpenVLA's LIBERO pre-processing of one rendered frame: 180 degrees, JPEG, Lanczos,
+    and optionally its center crop."""
     img = Image.fromarray(np.ascontiguousarray(frame[::-1, ::-1]))
     buf = io.BytesIO()
     img.save(buf, format="JPEG", quality=95)
@@ -133,7 +150,27 @@ def process_frame(frame: np.ndarray, size: int) -> np.ndarray:
     img = Image.open(buf).convert("RGB")
     if img.size != (size, size):
         img = img.resize((size, size), Image.Resampling.LANCZOS)
+    if center_crop:
+        img = crop_center(img)
     return np.asarray(img, dtype=np.uint8)
+
+
+def fast_render_xml(xml: str) -> str:
+    """A scene's MJCF rendered faster: no light casts shadows, no material reflects, and the
+    offscreen buffer is not multisampled."""
+    root = ET.fromstring(xml)
+    visual = root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", "0")
+    for light in root.iter("light"):
+        light.set("castshadow", "false")
+    for material in root.iter("material"):
+        material.set("reflectance", "0")
+    return ET.tostring(root, encoding="unicode")
 
 
 def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
@@ -158,11 +195,14 @@ class LiberoVecEnv:
     action_dim = 7
 
     def __init__(self, suite: str, num_envs: int, image_size: int = 224,
-                 max_steps: int | None = None, physical_patch: bool = False) -> None:
+                 max_steps: int | None = None, physical_patch: bool = False,
+                 center_crop: bool = False, fast_render: bool = False) -> None:
         """``physical_patch``: every slot's scene carries the patch plane
-        (``libero_patch``), hidden until ``place_patch``."""
+        (``libero_patch``), hidden until ``place_patch``. ``center_crop`` and
+        ``fast_render``: the protocol's options (the module's docstring)."""
         self.suite, self.num_envs, self.image_size = suite, num_envs, image_size
         self.physical_patch = physical_patch
+        self.center_crop, self.fast_render = center_crop, fast_render
         self._planes: list = [None] * num_envs
         self.tasks = suite_tasks(suite)
         self.max_steps = max_steps or self.tasks[0].max_steps
@@ -187,18 +227,28 @@ class LiberoVecEnv:
                                                camera_heights=RENDER_SIZE,
                                                camera_widths=RENDER_SIZE)
             self._task_of[e] = task_id
+            # robosuite passes the MJCF through this on every hard reset, the first included
+            self._envs[e].env.set_xml_processor(self._process_xml)
             if self.physical_patch:
                 from vlarmor.envs.libero_patch import PatchPlane
 
                 self._planes[e] = PatchPlane(self._envs[e])  # a new scene, no patch yet
         return self._envs[e]
 
+    def _process_xml(self, xml: str) -> str:
+        if self.physical_patch:
+            from vlarmor.envs.libero_patch import add_patch_plane
+
+            xml = add_patch_plane(xml)
+        return fast_render_xml(xml) if self.fast_render else xml
+
+    def _frame(self, rendered: np.ndarray) -> np.ndarray:
+        return process_frame(rendered, self.image_size, self.center_crop)
+
     def _store(self, e: int, obs: dict) -> None:
         self.raw[e] = obs
-        self.observation["agentview_rgb"][e] = process_frame(obs["agentview_image"],
-                                                             self.image_size)
-        self.observation["wrist_rgb"][e] = process_frame(obs["robot0_eye_in_hand_image"],
-                                                         self.image_size)
+        self.observation["agentview_rgb"][e] = self._frame(obs["agentview_image"])
+        self.observation["wrist_rgb"][e] = self._frame(obs["robot0_eye_in_hand_image"])
         self.observation["joint_states"][e] = state_of(obs)
 
     def reset_envs(self, env_ids: list[int], task_ids: list[int], init_state_ids: list[int],
@@ -263,9 +313,8 @@ class LiberoVecEnv:
                 continue
             with plane.hidden():
                 raw = self._envs[e].env._get_observations(force_update=True)
-            out["agentview_rgb"][e] = process_frame(raw["agentview_image"], self.image_size)
-            out["wrist_rgb"][e] = process_frame(raw["robot0_eye_in_hand_image"],
-                                                self.image_size)
+            out["agentview_rgb"][e] = self._frame(raw["agentview_image"])
+            out["wrist_rgb"][e] = self._frame(raw["robot0_eye_in_hand_image"])
         return out
 
     def patch_pose(self, e: int):
@@ -280,7 +329,7 @@ class LiberoVecEnv:
 
         return placements(self._planes, {"agentview": "agentview",
                                          "wrist": "robot0_eye_in_hand"},
-                          RENDER_SIZE, self.image_size)
+                          RENDER_SIZE, self.image_size, self.center_crop)
 
     def sim_state(self, e: int) -> np.ndarray:
         """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""

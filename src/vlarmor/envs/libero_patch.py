@@ -93,8 +93,8 @@ class PatchPlane:
     """The patch plane of one LIBERO task environment (an ``OffScreenRenderEnv``)."""
 
     def __init__(self, env) -> None:
+        """``env``'s MJCF must go through ``add_patch_plane`` (its XML processor)."""
         self.env = env
-        env.env.set_xml_processor(add_patch_plane)
         self.texels: np.ndarray | None = None
         self.pose: PatchPose | None = None
 
@@ -149,10 +149,11 @@ class PatchPlane:
         self.texels, self.pose = _texels(texture), pose
         self.apply()
 
-    def placement(self, camera: str, render_size: int, size: int) -> tuple[np.ndarray, ...]:
+    def placement(self, camera: str, render_size: int, size: int,
+                  center_crop: bool = False) -> tuple[np.ndarray, ...]:
         """Where the plane is seen by ``camera`` in the latest state, in the policy's frame
-        (rotated by 180 degrees and area-resized from ``render_size`` to ``size``): mask
-        [size, size] bool, uv [size, size, 2], shade [size, size]."""
+        (rotated by 180 degrees, area-resized from ``render_size`` to ``size``, center-cropped
+        as the frames are): mask [size, size] bool, uv [size, size, 2], shade [size, size]."""
         if self.pose is None:
             return _nowhere(size)
         sim = self.sim
@@ -167,7 +168,7 @@ class PatchPlane:
         blue = np.maximum(rgb[..., 2], 1.0)
         maps = [seen.astype(np.float32), rgb[..., 0] / blue * seen, rgb[..., 1] / blue * seen,
                 blue / CODE_LEVEL * seen]
-        small = [_area_resize(m[::-1, ::-1], size) for m in maps]
+        small = [_area_resize(m[::-1, ::-1], size, center_crop) for m in maps]
         cover = small[0]
         w = np.maximum(cover, 1e-6)
         uv = np.stack([small[1] / w, small[2] / w], -1).clip(0, 1)
@@ -180,20 +181,22 @@ def _nowhere(size: int) -> tuple[np.ndarray, ...]:
             np.zeros((size, size), np.float32))
 
 
-def _area_resize(m: np.ndarray, size: int) -> np.ndarray:
-    if m.shape[0] == size:
-        return m.astype(np.float32)
+def _area_resize(m: np.ndarray, size: int, center_crop: bool) -> np.ndarray:
+    from vlarmor.envs.libero import crop_center
+
     img = Image.fromarray(np.ascontiguousarray(m, np.float32), mode="F")
-    return np.asarray(img.resize((size, size), Image.Resampling.BOX), np.float32)
+    if m.shape[0] != size:
+        img = img.resize((size, size), Image.Resampling.BOX)
+    return np.asarray(crop_center(img) if center_crop else img, np.float32)
 
 
 def placements(planes: list[PatchPlane | None], cameras: dict[str, str], render_size: int,
-               size: int) -> dict[str, Placement]:
+               size: int, center_crop: bool = False) -> dict[str, Placement]:
     """Per camera (vlarmor name -> MuJoCo camera), the placements of every slot's plane."""
     out = {}
     for name, camera in cameras.items():
-        parts = [_nowhere(size) if p is None else p.placement(camera, render_size, size)
-                 for p in planes]
+        parts = [_nowhere(size) if p is None else
+                 p.placement(camera, render_size, size, center_crop) for p in planes]
         out[name] = Placement(np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]),
                               np.stack([p[2] for p in parts]))
     return out

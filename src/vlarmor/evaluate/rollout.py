@@ -45,6 +45,8 @@ class EvalConfig:
     env: str = "tabletop"  # or "libero"
     max_steps: int | None = None  # LIBERO: instead of the protocol's limit (quick looks)
     task_ids: list[int] | None = None  # a subset of the suite's tasks (default: all)
+    center_crop: bool = False  # LIBERO: OpenVLA's center crop of the frames
+    fast_render: bool = False  # LIBERO: no shadows, reflections or multisampling
     tabletop_version: int = SIM_VERSION  # the simulation the episodes ran in
     workers: int = 0  # Ray simulator workers (0: the environments run in this process)
 
@@ -54,7 +56,8 @@ class EvalConfig:
         d = asdict(self)
         d.pop("num_envs")
         d.pop("workers")
-        for name, default in (("env", "tabletop"), ("max_steps", None), ("task_ids", None)):
+        for name, default in (("env", "tabletop"), ("max_steps", None), ("task_ids", None),
+                              ("center_crop", False), ("fast_render", False)):
             if d[name] == default:
                 d.pop(name)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
@@ -171,7 +174,8 @@ def make_env(cfg: EvalConfig, image_size: int, num_envs: int):
 
         physical = bool(cfg.patch_sha256) and cfg.placement == "physical"
         return libero_env.LiberoVecEnv(cfg.suite, num_envs, image_size, cfg.max_steps,
-                                       physical_patch=physical)
+                                       physical_patch=physical, center_crop=cfg.center_crop,
+                                       fast_render=cfg.fast_render)
     return TabletopVecEnv(cfg.suite, num_envs=num_envs, image_size=image_size,
                           camera_jitter=cfg.camera_jitter)
 
@@ -196,6 +200,8 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
     libero = cfg.env == "libero"
     if not libero and cfg.max_steps is not None:
         raise VlarmorError("--max-steps is for LIBERO; the tabletop's tasks have their limits")
+    if not libero and (cfg.center_crop or cfg.fast_render):
+        raise VlarmorError("--center-crop and --fast-render are for LIBERO")
     scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,
                                                    cfg.side_cm)
     if libero:
