@@ -145,6 +145,30 @@ def test_ar_decoding_matches_teacher_forcing():
     assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
 
 
+@pytest.mark.parametrize("prefix_lm", [True, False])
+def test_ar_visual_tokens_read_the_instruction_only_under_the_prefix_lm_mask(prefix_lm):
+    torch.manual_seed(0)
+    cfg = TinyConfig.defaults("ar", VOCAB)
+    assert cfg.prefix_lm  # new tiny-ar checkpoints; older configs load without the field
+    cfg.prefix_lm = prefix_lm
+    policy = TinyPolicy(TinyVLA(cfg), "tiny-ar")
+    obs, images, text, proprio, actions = batch(policy, b=1)
+    seen = []
+    policy.model.blocks[0].register_forward_hook(lambda m, i, o: seen.append(o[0].detach()))
+    p_n = policy.normalise_proprio(proprio)
+    for words in (VOCAB[4:7], VOCAB[7:10]):
+        ids, mask = policy.tokenizer.encode([" ".join(words)])
+        policy.model(images, ids, mask, p_n, actions_n=actions, attention=False)
+    vis = slice(1, 1 + policy.model.n_vis)
+    assert torch.equal(seen[0][:, vis], seen[1][:, vis]) != prefix_lm
+
+
+def test_checkpoints_from_before_the_prefix_lm_keep_the_causal_mask():
+    from vlarmor.policies import load_policy
+
+    assert load_policy("tiny-ar", suite="object").cfg.prefix_lm is False
+
+
 def test_unknown_words_are_handled():
     policy = make_policy("ar")
     obs, _, _, _, _ = batch(policy, b=1)

@@ -29,6 +29,9 @@ class TinyConfig:
     bins: int = 256
     embed_dim: int = 64
     flow_steps: int = 5
+    # ar: the prefix [BOS, vision, words] attends bidirectionally (a prefix LM), so that the
+    # visual tokens read the instruction; False is OpenVLA's causal mask over everything
+    prefix_lm: bool = False
     action_q01: list[float] = field(default_factory=lambda: [-1.0] * 4)
     action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
     proprio_mean: list[float] = field(default_factory=lambda: [0.0] * 4)
@@ -57,4 +60,5 @@ class TinyConfig:
         """The shipped architectures: all three see both cameras and the proprio state (at 64
         pixels the agentview alone cannot place the fingers within a grasp's tolerance); ar
         predicts one action, oft and flow chunks of 4."""
-        return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=1 if kind == "ar" else 4)
+        return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=1 if kind == "ar" else 4,
+                   prefix_lm=kind == "ar")

@@ -3,6 +3,8 @@ attention probabilities are returned per layer and head, and one of three action
 
 - ``ar``   (OpenVLA-like): [BOS, vision, words, proprio, ACT, a_0 .. a_{A-2}] under a causal
            mask; the positions ACT, a_0 .. a_{A-2} emit the A action tokens (256 bins each).
+           With ``prefix_lm`` (the default for new checkpoints) BOS, vision and words attend
+           to each other both ways, so the visual tokens read the instruction.
            Unlike OpenVLA it reads the proprio state: at 64 pixels the gripper's height over an
            object is below a pixel in the agentview image.
 - ``oft``  (OpenVLA-OFT-like): [vision, words, proprio, q_1 .. q_K]; the prefix is causal, the K
@@ -131,8 +133,12 @@ class VisualEncoder(nn.Module):
         return x, self.embed(x.mean(1))
 
 
-def _causal(n: int, device) -> torch.Tensor:
-    return torch.full((n, n), NEG, device=device).triu(1)
+def _causal(n: int, device, prefix: int = 0) -> torch.Tensor:
+    """The additive causal mask over ``n`` positions; the first ``prefix`` attend to each
+    other both ways."""
+    bias = torch.full((n, n), NEG, device=device).triu(1)
+    bias[:prefix, :prefix] = 0.0
+    return bias
 
 
 class TinyVLA(nn.Module):
@@ -187,6 +193,10 @@ class TinyVLA(nn.Module):
         pooled = (emb * m).sum(1) / m.sum(1).clamp_min(1.0)
         return emb, self.text_embed(pooled)
 
+    def _prefix_len(self) -> int:
+        """ar: the positions attended bidirectionally, BOS, vision and words (prefix_lm)."""
+        return 1 + self.n_vis + self.cfg.max_words if self.cfg.prefix_lm else 0
+
     def bins_of(self, actions_n: torch.Tensor) -> torch.Tensor:
         """Normalised actions in [-1, 1] -> bin ids [.., A]."""
         b = ((actions_n.clamp(-1, 1) + 1) / 2 * self.cfg.bins).long()
@@ -230,7 +240,7 @@ class TinyVLA(nn.Module):
             x = torch.cat([bos, vis, words, prop, act, prev], 1)
             key_ok = [torch.ones(b, 1, dtype=torch.bool, device=dev), *key_ok,
                       torch.ones(b, 1 + cfg.action_dim, dtype=torch.bool, device=dev)]
-            bias = _causal(x.shape[1], dev)
+            bias = _causal(x.shape[1], dev, self._prefix_len())
             vis_slice = slice(1, 1 + n_vis)
             txt_slice = slice(1 + n_vis, 1 + n_vis + n_w)
             q_slice = slice(x.shape[1] - cfg.action_dim, x.shape[1])
@@ -326,7 +336,8 @@ class TinyVLA(nn.Module):
         cache = []
         h = x
         for block in self.blocks:
-            h, _, _, _, kv = block(h, _causal(n, dev)[None, None] + pad, need_probs=False)
+            h, _, _, _, kv = block(h, _causal(n, dev, self._prefix_len())[None, None] + pad,
+                                   need_probs=False)
             cache.append(kv)
         bins = []
         last = self.norm(h[:, -1:])
