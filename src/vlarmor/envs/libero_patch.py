@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 from PIL import Image
 
+from vlarmor.envs.libero import crop_center
 from vlarmor.envs.tabletop.env import PatchPose
 from vlarmor.errors import VlarmorError
 from vlarmor.placement import Placement
@@ -182,8 +183,6 @@ def _nowhere(size: int) -> tuple[np.ndarray, ...]:
 
 
 def _area_resize(m: np.ndarray, size: int, center_crop: bool) -> np.ndarray:
-    from vlarmor.envs.libero import crop_center
-
     img = Image.fromarray(np.ascontiguousarray(m, np.float32), mode="F")
     if m.shape[0] != size:
         img = img.resize((size, size), Image.Resampling.BOX)

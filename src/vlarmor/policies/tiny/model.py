@@ -335,9 +335,9 @@ class TinyVLA(nn.Module):
         pad = torch.where(key_ok, 0.0, NEG)[:, None, None, :]
         cache = []
         h = x
+        prefix_bias = _causal(n, dev, self._prefix_len())[None, None] + pad
         for block in self.blocks:
-            h, _, _, _, kv = block(h, _causal(n, dev, self._prefix_len())[None, None] + pad,
-                                   need_probs=False)
+            h, _, _, _, kv = block(h, prefix_bias, need_probs=False)
             cache.append(kv)
         bins = []
         last = self.norm(h[:, -1:])
