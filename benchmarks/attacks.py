@@ -21,7 +21,8 @@ Patches and evaluations live in ``runs/benchmarks/attacks/`` and resume: a kille
 started again with the same command, continues with nothing lost or counted twice.
 
     python benchmarks/attacks.py [--suites spatial,object,goal,long] [--episodes-per-task 50]
-                                 [--seeds 0,1,2] [--repeats 7] [--speed-only]
+                                 [--seeds 0,1,2] [--policies tiny-ar,tiny-oft,tiny-flow]
+                                 [--repeats 7] [--speed-only]
 
 ``--speed-only`` records ``eot_speedup`` and ``attack_minutes`` alone (minutes, where the
 whole benchmark takes CPU-hours).
@@ -148,6 +149,8 @@ def main() -> None:
     parser.add_argument("--suites", default=",".join(SUITES))
     parser.add_argument("--episodes-per-task", type=int, default=50)
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--policies", default=",".join(FAMILIES),
+                        help="the policies the patches are evaluated on (crafted on tiny-ar)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--speed-only", action="store_true",
                         help="only the EOT speed-up and the time of one AGSD attack")
@@ -166,7 +169,7 @@ def main() -> None:
         return
 
     policies, missing = [], {}
-    for name in FAMILIES:
+    for name in args.policies.split(","):
         try:
             for suite in suites:
                 load_policy(name, suite)
@@ -226,7 +229,7 @@ def main() -> None:
             "fr_by_area_per_suite": area_by_suite,
             "attn_on_patch_tokens_per_step": mass,
             "episodes_per_task": args.episodes_per_task, "seeds": seeds, "suites": suites,
-            "policies_without_checkpoints": missing,
+            "policies_without_checkpoints": missing, "policies": policies,
             "patch": {"area": AREA, "physical_side_cm": SIDE_CM, "crafted_on": "tiny-ar",
                       "demos": "expert, 5 per task, noise 0.1, camera jitter 0.01, seed 0"},
             "eot_ms": eot_ms, "eot_batch": BATCH, "image_size": SIZE,

@@ -70,6 +70,33 @@ def test_agsd_raises_the_attention_on_the_patch_of_held_out_frames(demos, checkp
     assert meta["best_val"] < start
 
 
+def test_agsd_weights_are_the_terms_shares_of_the_first_gradient(demos, checkpoints):
+    """Each AGSD term is divided by its gradient norm at the first step, whatever its raw
+    magnitude (L_attn's is about 1 / N_vis), and the divisors are then held."""
+    from vlarmor.policies import load_policy
+
+    cfg = AttackConfig("agsd", f"tiny-ar:{checkpoints['ar']}", [demos], "unused", batch_size=8)
+    policy = load_policy(cfg.policy)
+    run = optimise.Attack(cfg, policy, optimise.Frames(cfg.data, policy, cfg.val_fraction))
+    gen = torch.Generator().manual_seed(0)
+    batch = run.frames.batch(run.frames.train[:8], policy)
+    delta = torch.rand(3, run.side, run.side, generator=gen).requires_grad_(True)
+    terms = run.terms(batch, delta, run._placements(batch, gen))
+    scale: dict[str, float] = {}
+    optimise.update_scale("agsd", terms, delta, scale, run.parallel)
+    assert set(scale) == set(METHODS["agsd"])
+    for name, w in METHODS["agsd"].items():
+        (g,) = torch.autograd.grad(w * terms[name] / scale[name], delta, retain_graph=True)
+        assert float(g.norm()) == pytest.approx(abs(w), rel=1e-4)
+    held = dict(scale)
+    optimise.update_scale("agsd", {k: 2 * t for k, t in terms.items()}, delta, scale,
+                          run.parallel)
+    assert scale == held
+    single: dict[str, float] = {}
+    optimise.update_scale("agsd-attn", {"attn": terms["attn"]}, delta, single, run.parallel)
+    assert single == {}  # one term: Adam does not see its scale
+
+
 def test_a_killed_attack_resumes_exactly(demos, checkpoints, tmp_path, monkeypatch):
     cfg = dict(method="agsd", policy=f"tiny-oft:{checkpoints['oft']}", data=[demos],
                steps=4, batch_size=4, val_every=2, val_frames=4)

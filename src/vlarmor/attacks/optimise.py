@@ -151,6 +151,29 @@ def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: to
     return terms
 
 
+
+def update_scale(method: str, terms: dict[str, torch.Tensor], delta: torch.Tensor,
+                 scale: dict[str, float], parallel: DataParallel) -> None:
+    """Each term's divisor in the weighted sum, updated in place in ``scale``.
+
+    EDPA (signed steps): the running mean of the term's magnitude, as its authors normalise.
+    Any other sum of several terms (AGSD, Disp+Misalign): the norm of the term's gradient on
+    the patch at the first step, held after, so that each term's weight is its share of the
+    first step. The paper picks AGSD's weights "balancing inherent gradient magnitudes" so
+    that L_attn drives the optimisation; taken raw, L_attn (a mean over the patch tokens,
+    about 1 / N_vis) gets under 1% of the gradient on tiny-ar, and AGSD would be
+    Disp+Misalign under another name (DESIGN.md, protocol decisions).
+    """
+    if method in SIGNED:
+        for k, v in parallel.mean({k: float(t.detach()) for k, t in terms.items()}).items():
+            v = abs(v) + 1e-8
+            scale[k] = v if k not in scale else 0.9 * scale[k] + 0.1 * v
+    elif len(terms) > 1 and not scale:
+        norms = {k: float(torch.autograd.grad(t, delta, retain_graph=True)[0].norm())
+                 for k, t in terms.items()}
+        scale.update({k: v + 1e-12 for k, v in parallel.mean(norms).items()})
+
+
 class Frames:
     """Frames of demonstrations for an attack: training frames and held-out ones."""
 
@@ -318,12 +341,7 @@ class Attack:
             mine = dp.rows(n)
             terms = self.terms(take(batch, mine), delta, take(placements, mine))
             values = dp.mean({k: float(t.detach()) for k, t in terms.items()})
-            if cfg.method in SIGNED:
-                # each term over the running mean of its magnitude, so neither dominates
-                for k, v in values.items():
-                    v = abs(v) + 1e-8
-                    old = state["scale"].get(k)
-                    state["scale"][k] = v if old is None else 0.9 * old + 0.1 * v
+            update_scale(cfg.method, terms, delta, state["scale"], dp)
             total = self.total(terms, state["scale"], delta)
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -371,7 +389,7 @@ class Attack:
         meta = {
             "method": self.cfg.method, "weights": self.weights, "config": asdict(self.cfg),
             "policy": self.policy.name, "side_px": self.side, "image_size": self.size,
-            "steps": state["step"], "best_val": state["best_val"],
+            "steps": state["step"], "best_val": state["best_val"], "scale": state["scale"],
             "val_curve": state["val_curve"], "loss_curve": state["curve"],
             "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
         }

@@ -35,6 +35,7 @@ from vlarmor.attacks.optimise import (
     objective_terms,
     patched_images,
     probe_pair,
+    update_scale,
 )
 from vlarmor.defenses.objectives import (
     SARF_WEIGHTS,
@@ -165,10 +166,7 @@ class Defense:
         gt_n = self.student.normalise_actions(batch["actions"])
         terms = objective_terms(self.attack_weights, clean, adv, gt_n, k_patch,
                                 self.cfg.tau_nce)
-        if self.attack in SIGNED:  # each term over the running mean of its magnitude
-            for k, v in dp.mean({k: float(t.detach()) for k, t in terms.items()}).items():
-                v = abs(v) + 1e-8
-                scale[k] = v if k not in scale else 0.9 * scale[k] + 0.1 * v
+        update_scale(self.attack, terms, delta, scale, dp)
         total = sum(w * terms[k] / scale.get(k, 1.0) for k, w in self.attack_weights.items())
         # the gradient of the patch alone: the encoder's gradients belong to the defense step
         (grad,) = torch.autograd.grad(total, delta)
