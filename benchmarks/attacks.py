@@ -91,7 +91,7 @@ def craft(method: str, suite: str, area: float = AREA, physical: bool = False,
     name = f"{method}-physical" if physical else (
         method if area == AREA else f"{method}-area{area:g}")
     out = folder / suite / name
-    path = out.with_suffix(".safetensors")
+    path = out.with_name(out.name + ".safetensors")  # the area's dot is not a suffix
     if path.is_file() and not out.with_name(out.name + ".state.safetensors").is_file():
         return path
     demos = ROOT / "patches" / suite / "demos.hdf5"  # the same frames for every policy

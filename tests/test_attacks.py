@@ -159,3 +159,11 @@ def test_an_attack_writes_into_a_folder_that_does_not_exist_yet(demos, checkpoin
                        str(tmp_path / "new" / "folder" / "patch"), steps=2, batch_size=4,
                        val_every=1, val_frames=4)
     assert attack(cfg).is_file()
+
+
+@pytest.mark.parametrize("out", ["agsd-area0.01", "agsd-area0.01.safetensors"])
+def test_a_dot_in_the_patch_name_stays_in_it(out, demos, checkpoints, tmp_path):
+    cfg = AttackConfig("random", f"tiny-ar:{checkpoints['ar']}", [demos], str(tmp_path / out))
+    assert attack(cfg) == tmp_path / "agsd-area0.01.safetensors"
+    assert {p.name for p in tmp_path.iterdir()} == {
+        "agsd-area0.01.safetensors", "agsd-area0.01.png", "agsd-area0.01.json"}

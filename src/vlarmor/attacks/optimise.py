@@ -162,7 +162,7 @@ def update_scale(method: str, terms: dict[str, torch.Tensor], delta: torch.Tenso
     first step. The paper picks AGSD's weights "balancing inherent gradient magnitudes" so
     that L_attn drives the optimisation; taken raw, L_attn (a mean over the patch tokens,
     about 1 / N_vis) gets under 1% of the gradient on tiny-ar, and AGSD would be
-    Disp+Misalign under another name (DESIGN.md, protocol decisions).
+    Disp+Misalign under another name (README, `vlarmor attack`).
     """
     if method in SIGNED:
         for k, v in parallel.mean({k: float(t.detach()) for k, t in terms.items()}).items():
@@ -246,8 +246,14 @@ class Attack:
         for p in policy.model.parameters():
             p.requires_grad_(False)
         policy.model.eval()
-        self.out = Path(cfg.out).with_suffix("")
-        self.state_path = self.out.with_name(self.out.name + ".state.safetensors")
+        # OUT or OUT.safetensors; a dot inside the name (agsd-area0.01) stays part of it
+        out = Path(cfg.out)
+        self.out = out.with_suffix("") if out.suffix == ".safetensors" else out
+        self.state_path = self.file(".state.safetensors")
+
+    def file(self, suffix: str) -> Path:
+        """One of the attack's files: OUT + ``suffix``."""
+        return self.out.with_name(self.out.name + suffix)
 
     # ------------------------------------------------------------------ validation
     def _val_batch(self) -> tuple[dict, object]:
@@ -377,14 +383,14 @@ class Attack:
                     self._save(snapshot)
         if not self.weights:
             state["best_val"] = None
-        path = self.out.with_suffix(".safetensors")
+        path = self.file(".safetensors")
         if dp.is_main:
             path = self._write(best, state)
         dp.barrier()
         return path
 
     def _write(self, best: torch.Tensor, state: dict) -> Path:
-        path = self.out.with_suffix(".safetensors")
+        path = self.file(".safetensors")
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             "method": self.cfg.method, "weights": self.weights, "config": asdict(self.cfg),
@@ -403,8 +409,8 @@ class Attack:
                       **({"side_cm": self.cfg.side_cm} if self.physical else {})})})
         os.replace(tmp, path)
         img = (best.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        Image.fromarray(img).save(self.out.with_suffix(".png"))
-        self.out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+        Image.fromarray(img).save(self.file(".png"))
+        self.file(".json").write_text(json.dumps(meta, indent=1) + "\n")
         return path
 
 
