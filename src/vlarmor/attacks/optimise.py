@@ -151,7 +151,6 @@ def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: to
     return terms
 
 
-
 def update_scale(method: str, terms: dict[str, torch.Tensor], delta: torch.Tensor,
                  scale: dict[str, float], parallel: DataParallel) -> None:
     """Each term's divisor in the weighted sum, updated in place in ``scale``.
