@@ -34,7 +34,7 @@ demo: $(STAMP)
 test: $(STAMP) $(HF_STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/pytest
-	$(HF_VENV)/bin/pytest tests/test_openvla.py tests/test_parallel.py
+	$(HF_VENV)/bin/pytest tests/test_openvla.py tests/test_pi0.py tests/test_parallel.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/tabletop_speed.py

@@ -561,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
-                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY], pi0:DIR")
     p.add_argument("--suite", required=True, help="spatial, object, goal, long, or all")
     p.add_argument("--episodes-per-task", type=int, default=50)
     p.add_argument("--seeds", default="0,1,2")
@@ -603,7 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", required=True,
                    help="agsd, agsd-attn, agsd-sem, uada, upa, edpa or random")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
-                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY], pi0:DIR")
     p.add_argument("--suite", required=True,
                    help="spatial, object, goal or long; --env libero: libero_object, ...")
     p.add_argument("--placement", default="digital",
@@ -639,7 +639,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "(SARF or AF; resumes from --out)")
     p.add_argument("--method", required=True, help="sarf or af")
     p.add_argument("--policy", required=True, help="tiny-ar, tiny-oft, tiny-flow, NAME:PATH, "
-                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY]")
+                   "or openvla:DIR[:KEY], openvla-oft:DIR[:KEY], pi0:DIR")
     p.add_argument("--suite", required=True,
                    help="spatial, object, goal or long; --env libero: libero_object, ...")
     p.add_argument("--only", help="SARF ablation: pcad or geo alone")

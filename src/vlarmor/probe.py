@@ -141,12 +141,14 @@ class ChunkedActing:
             self._queues.pop(e, None)
 
 
-def twin(model: nn.Module, attr: str, replacement: nn.Module) -> nn.Module:
-    """A shallow copy of ``model`` whose child ``attr`` is ``replacement``; every other
-    submodule and parameter is the original's (shared, not copied)."""
+def twin(model: nn.Module, path: str, replacement: nn.Module) -> nn.Module:
+    """A shallow copy of ``model`` whose submodule at ``path`` (``a.b.c``) is
+    ``replacement``; every other submodule and parameter is the original's (shared, not
+    copied). The modules along the path are shallow copies too, so ``model`` is unchanged."""
+    head, _, rest = path.partition(".")
     out = copy.copy(model)
     out._modules = dict(model._modules)
-    out._modules[attr] = replacement
+    out._modules[head] = twin(model._modules[head], rest, replacement) if rest else replacement
     return out
 
 

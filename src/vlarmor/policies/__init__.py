@@ -1,6 +1,7 @@
 """Policies by name: ``tiny-ar`` loads the shipped checkpoint, ``tiny-ar:PATH`` another;
 ``openvla:DIR[:KEY]`` and ``openvla-oft:DIR[:KEY]`` a Hugging Face checkpoint directory, ``KEY``
-naming its dataset statistics (the ``unnorm_key``; by default the suite's, or the only one).
+naming its dataset statistics (the ``unnorm_key``; by default the suite's, or the only one);
+``pi0:DIR`` a LeRobot pi0 checkpoint directory.
 
 A tiny checkpoint is a directory with ``model.safetensors``; per-suite checkpoints in its
 ``spatial/``, ``object/``, ... serve their suites, the directory's own checkpoint (multi-task)
@@ -15,7 +16,7 @@ from vlarmor.errors import VlarmorError
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 FAMILIES = ("tiny-ar", "tiny-oft", "tiny-flow")
-HF_FAMILIES = ("openvla", "openvla-oft")
+HF_FAMILIES = ("openvla", "openvla-oft", "pi0")
 
 
 def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
@@ -44,16 +45,25 @@ def checkpoint_dir(spec: str, suite: str | None = None) -> Path:
 
 def load_policy(spec: str, suite: str | None = None, device: str | None = None,
                 dtype: str | None = None, gradient_checkpointing: bool = False):
-    """``NAME`` (the shipped checkpoint), ``NAME:PATH`` or ``openvla[-oft]:DIR[:KEY]`` -> a
-    Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset statistics).
-    ``device``, ``dtype`` and ``gradient_checkpointing`` are for OpenVLA (default: the GPU if
-    there is one, the checkpoint's dtype there, float32 on the CPU); tiny VLAs run in float32
-    on the CPU."""
+    """``NAME`` (the shipped checkpoint), ``NAME:PATH``, ``openvla[-oft]:DIR[:KEY]`` or
+    ``pi0:DIR`` -> a Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset
+    statistics). ``device`` and ``dtype`` are for OpenVLA and pi0, ``gradient_checkpointing``
+    for OpenVLA (default: the GPU if there is one, the checkpoint's dtype there, float32 on
+    the CPU); tiny VLAs run in float32 on the CPU."""
     import torch
 
     from vlarmor.policies.tiny import TinyPolicy, load_checkpoint
 
     name, _, rest = spec.partition(":")
+    if name == "pi0":
+        from vlarmor.policies.lerobot import load_pi0
+
+        if not rest:
+            raise VlarmorError("pi0 needs a checkpoint directory: pi0:DIR")
+        if gradient_checkpointing:
+            raise VlarmorError("pi0 has no gradient checkpointing in vlarmor yet")
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        return load_pi0(Path(rest), device=device, dtype=dtype, name=spec)
     if name in HF_FAMILIES:
         from vlarmor.policies.openvla import load_openvla
 

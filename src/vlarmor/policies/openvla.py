@@ -586,7 +586,7 @@ class OpenVLAPolicy(ChunkedActing):
 # ---------------------------------------------------------------------------- checkpoints
 
 
-def _atomic_save(tensors: dict[str, torch.Tensor], path: Path) -> None:
+def atomic_save(tensors: dict[str, torch.Tensor], path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp),
               metadata={"format": "pt"})
@@ -596,17 +596,17 @@ def _atomic_save(tensors: dict[str, torch.Tensor], path: Path) -> None:
 def save_checkpoint(model: OpenVLA, cfg: dict, directory: Path) -> None:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    _atomic_save(model.core_state_dict(), directory / "model.safetensors")
+    atomic_save(model.core_state_dict(), directory / "model.safetensors")
     for name in OFT_FILES:
         module = getattr(model, name)
         if module is not None:
-            _atomic_save(module.state_dict(), directory / f"{name}.safetensors")
+            atomic_save(module.state_dict(), directory / f"{name}.safetensors")
     tmp = directory / "config.json.tmp"
     tmp.write_text(json.dumps(cfg, indent=2) + "\n")
     os.replace(tmp, directory / "config.json")
 
 
-def _weight_files(directory: Path) -> list[Path]:
+def weight_files(directory: Path) -> list[Path]:
     index = directory / "model.safetensors.index.json"
     if index.is_file():
         try:
@@ -625,7 +625,7 @@ def _weight_files(directory: Path) -> list[Path]:
                        "model.safetensors.index.json and its shards)")
 
 
-def _read_safetensors(path: Path, device: str) -> dict[str, torch.Tensor]:
+def read_safetensors(path: Path, device: str) -> dict[str, torch.Tensor]:
     try:
         with safe_open(str(path), framework="pt", device=device) as f:
             return {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no iter)
@@ -715,13 +715,13 @@ def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None 
     if not any((directory / f).is_file() for f in ("tokenizer.json", "tokenizer.model")):
         raise VlarmorError(f"checkpoint {directory} is missing its tokenizer (tokenizer.json)")
     state: dict[str, torch.Tensor] = {}
-    for f in _weight_files(directory):
-        state.update(_read_safetensors(f, "cpu"))
+    for f in weight_files(directory):
+        state.update(read_safetensors(f, "cpu"))
     oft_dims = None
     if kind == "openvla-oft":
         for part in OFT_FILES:
             state.update({f"{part}.{k.removeprefix('module.')}": v for k, v in
-                          _read_safetensors(_oft_file(directory, part), "cpu").items()})
+                          read_safetensors(_oft_file(directory, part), "cpu").items()})
         oft_dims = (len(cfg["norm_stats"][key]["action"]["q01"]),
                     state["proprio_projector.fc1.weight"].shape[1])
     with torch.device("meta"):
