@@ -360,6 +360,19 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"wrote {path} ({len(rows)} tasks)")
 
 
+def cmd_report(args: argparse.Namespace) -> None:
+    from vlarmor.report.tables import paper_tables
+
+    tables = paper_tables(Path(args.results))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    markdown = "\n".join(t.markdown() for t in tables)
+    (out / "tables.md").write_text(markdown)
+    (out / "tables.tex").write_text("\n".join(t.latex() for t in tables))
+    print(markdown)
+    print(f"wrote {out / 'tables.md'} and {out / 'tables.tex'}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from vlarmor.demos import run_expert
     from vlarmor.envs.tabletop import SUITES, PatchPose, get_task
@@ -678,6 +691,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patch", help="patch PNG (default: a random-noise patch)")
     p.add_argument("--patch-pose", default="0.12,-0.06,15,10", help="x,y,yaw_deg,side_cm")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("report", help="the paper's tables (Markdown, LaTeX) from benchmark "
+                       "results")
+    p.add_argument("--results", default="benchmarks/results",
+                   help="the folder of attacks.json and defenses.json")
+    p.add_argument("--out", default="runs/report")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("demo", help="the guided tour: renders, expert rollouts, summary")
     p.add_argument("--out", default="runs/demo")
