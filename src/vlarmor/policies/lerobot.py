@@ -272,6 +272,7 @@ class PI0Policy(ChunkedActing):
         self.steps = int(cfg.get("num_inference_steps", 10))
         self.text_len = int(cfg.get("tokenizer_max_length", 48))
         self.noise_shape = (self.chunk_size, self.max_action_dim)
+        self._generator = torch.Generator().manual_seed(0)  # the noise a run draws repeats
         self._queues: dict[int, list[np.ndarray]] = {}
 
     @property
@@ -441,7 +442,9 @@ class PI0Policy(ChunkedActing):
         cache = self.prefix_cache(emb, pad, txt)
         state = (torch.zeros(b, self.max_state_dim) if proprio is None
                  else self.normalise_state(proprio)).to(self.device)
-        x = (torch.randn(b, *self.noise_shape) if noise is None else noise).to(self.device)
+        if noise is None:
+            noise = torch.randn(b, *self.noise_shape, generator=self._generator)
+        x = noise.to(self.device)
         x = x.float()
         act_rows = torch.arange(1, 1 + self.chunk_size, device=self.device).expand(b, -1)
         for k in range(self.steps):
