@@ -568,10 +568,11 @@ def load_pi0(directory: Path, device: str = "cpu", dtype: str | None = None,
     if torch_dtype is None:
         raise VlarmorError(f"unknown dtype {dtype!r}; known: {', '.join(DTYPES)}")
     check_dtype(torch_dtype, device)
-    if not any((directory / f).is_file() for f in ("tokenizer.json", "tokenizer.model")):
-        raise VlarmorError(f"checkpoint {directory} is missing its tokenizer: LeRobot reads "
-                           "google/paligemma-3b-pt-224's from the Hub; save it into the "
-                           "directory (AutoTokenizer.from_pretrained(...).save_pretrained(DIR))")
+    if not (directory / "tokenizer.json").is_file():  # a fast one: the probe reads offsets
+        raise VlarmorError(f"checkpoint {directory} is missing its tokenizer (tokenizer.json): "
+                           "LeRobot reads google/paligemma-3b-pt-224's from the Hub; save it "
+                           "into the directory (AutoTokenizer.from_pretrained(...)"
+                           ".save_pretrained(DIR))")
     stats = _stats(directory, cfg)
     state: dict[str, torch.Tensor] = {}
     for f in weight_files(directory):
