@@ -45,9 +45,14 @@ from torch import nn
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.openvla import (
     DTYPES,
-    OBS_KEYS,
+    assign_checkpoint,
     atomic_save,
+    build_on,
     check_dtype,
+    images_from_obs,
+    load_tokenizer,
+    pick_dtype,
+    read_config,
     read_safetensors,
     require_hf,
     weight_files,
@@ -465,14 +470,7 @@ class PI0Policy(ChunkedActing):
 
     # ------------------------------------------------------------------ control
     def images_from_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        out = {}
-        for cam in self.cameras:
-            arr = np.asarray(obs[OBS_KEYS[cam]])
-            if arr.ndim != 4 or arr.shape[-1] != 3:
-                raise VlarmorError(f"{self.name} expects {cam} images (B, H, W, 3), got "
-                                   f"{arr.shape}")
-            out[cam] = torch.from_numpy(arr).permute(0, 3, 1, 2).float() / 255.0
-        return out
+        return images_from_obs(obs, self.cameras, self.name)
 
     @torch.inference_mode()
     def predict(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
@@ -543,31 +541,18 @@ def load_pi0(directory: Path, device: str = "cpu", dtype: str | None = None,
     """A LeRobot pi0 checkpoint directory (or one ``PI0Policy.save`` wrote) -> Probe. The
     network is created on the meta device and the checkpoint's tensors assigned."""
     require_hf()
-    from transformers import AutoTokenizer
     from transformers.models.gemma.modeling_gemma import GemmaRotaryEmbedding
-    from transformers.utils import logging as hf_logging
 
     directory = Path(directory)
-    if not directory.is_dir():
-        raise VlarmorError(f"checkpoint directory not found: {directory}")
+    cfg = read_config(directory)
     cfg_path = directory / "config.json"
-    if not cfg_path.is_file():
-        raise VlarmorError(f"checkpoint {directory} is missing config.json")
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise VlarmorError(f"checkpoint {cfg_path} is not JSON: {exc}") from None
     if cfg.get("type") != "pi0":
         raise VlarmorError(f"{cfg_path} is not a pi0 checkpoint (type {cfg.get('type')!r})")
     for key in ("paligemma_variant", "action_expert_variant", "chunk_size", "max_state_dim",
                 "max_action_dim", "image_resolution", "output_features"):
         if key not in cfg:
             raise VlarmorError(f"checkpoint {cfg_path} has no {key!r}")
-    torch_dtype = DTYPES.get(dtype or ("float32" if device == "cpu" else
-                                       cfg.get("dtype", "bfloat16")))
-    if torch_dtype is None:
-        raise VlarmorError(f"unknown dtype {dtype!r}; known: {', '.join(DTYPES)}")
-    check_dtype(torch_dtype, device)
+    torch_dtype = pick_dtype(dtype, device, cfg.get("dtype", "bfloat16"))
     if not (directory / "tokenizer.json").is_file():  # a fast one: the probe reads offsets
         raise VlarmorError(f"checkpoint {directory} is missing its tokenizer (tokenizer.json): "
                            "LeRobot reads google/paligemma-3b-pt-224's from the Hub; save it "
@@ -577,31 +562,13 @@ def load_pi0(directory: Path, device: str = "cpu", dtype: str | None = None,
     state: dict[str, torch.Tensor] = {}
     for f in weight_files(directory):
         state.update(read_safetensors(f, "cpu"))
-    with torch.device("meta"):
-        model = PI0(cfg)
-    expected = set(model.state_dict())
-    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
-    if missing or unexpected:
-        raise VlarmorError(f"checkpoint {directory} does not match pi0 "
-                           f"({cfg['paligemma_variant']} + {cfg['action_expert_variant']}): "
-                           f"missing {missing[:3]}, unexpected {unexpected[:3]}")
-    try:
-        model.load_state_dict(state, strict=True, assign=True)
-    except RuntimeError as exc:
-        raise VlarmorError(f"checkpoint {directory} does not match pi0: "
-                           f"{str(exc).splitlines()[-1].strip()}") from None
+    model = assign_checkpoint(lambda: PI0(cfg), state, directory,
+                              f"pi0 ({cfg['paligemma_variant']} + "
+                              f"{cfg['action_expert_variant']})")
     model = _with_buffers(model, GemmaRotaryEmbedding).to(device=device, dtype=torch_dtype)
     for gemma in (model.vlm.model.language_model, model.expert):  # RoPE stays in float32
         gemma.rotary_emb = GemmaRotaryEmbedding(gemma.config).to(device)
-    verbosity = hf_logging.get_verbosity()
-    hf_logging.set_verbosity_error()
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(str(directory))
-    except (OSError, ValueError) as exc:
-        raise VlarmorError(f"checkpoint {directory}: its tokenizer does not load: {exc}") from None
-    finally:
-        hf_logging.set_verbosity(verbosity)
-    return PI0Policy(model, cfg, tokenizer, stats, name or f"pi0:{directory}")
+    return PI0Policy(model, cfg, load_tokenizer(directory), stats, name or f"pi0:{directory}")
 
 
 # ---------------------------------------------------------------------------- random instances
@@ -643,13 +610,7 @@ def random_policy(size: str = "tiny", words: list[str] = (), seed: int = 0,
     check_dtype(torch_dtype, device)
     cfg = random_config(size, action_dim, state_dim)
     torch.manual_seed(seed)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch_dtype)
-    try:
-        with torch.device(device):
-            model = PI0(cfg)
-    finally:
-        torch.set_default_dtype(previous)
+    model = build_on(lambda: PI0(cfg), device, torch_dtype)
     gen = torch.Generator().manual_seed(seed)
     stats = {"observation.state.mean": torch.randn(state_dim, generator=gen) * 0.1,
              "observation.state.std": torch.rand(state_dim, generator=gen) + 0.5,

@@ -63,6 +63,18 @@ def require_hf() -> None:
             raise VlarmorError(f"OpenVLA needs {module}: pip install 'vlarmor[hf]'") from None
 
 
+def images_from_obs(obs: dict[str, np.ndarray], cameras: tuple[str, ...], name: str
+                    ) -> dict[str, torch.Tensor]:
+    """The benchmark's uint8 frames (B, H, W, 3) of ``cameras`` -> [B, 3, H, W] in [0, 1]."""
+    out = {}
+    for cam in cameras:
+        arr = np.asarray(obs[OBS_KEYS[cam]])
+        if arr.ndim != 4 or arr.shape[-1] != 3:
+            raise VlarmorError(f"{name} expects {cam} images (B, H, W, 3), got {arr.shape}")
+        out[cam] = torch.from_numpy(arr).permute(0, 3, 1, 2).float() / 255.0
+    return out
+
+
 # ---------------------------------------------------------------------------- modules
 
 
@@ -553,14 +565,7 @@ class OpenVLAPolicy(ChunkedActing):
 
     # ------------------------------------------------------------------ control
     def images_from_obs(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        out = {}
-        for cam in self.cameras:
-            arr = np.asarray(obs[OBS_KEYS[cam]])
-            if arr.ndim != 4 or arr.shape[-1] != 3:
-                raise VlarmorError(f"{self.name} expects {cam} images (B, H, W, 3), got "
-                                   f"{arr.shape}")
-            out[cam] = torch.from_numpy(arr).permute(0, 3, 1, 2).float() / 255.0
-        return out
+        return images_from_obs(obs, self.cameras, self.name)
 
     @torch.inference_mode()
     def predict(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
@@ -659,6 +664,72 @@ def check_dtype(dtype: torch.dtype, device: str) -> None:
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
+def read_config(directory: Path) -> dict:
+    """A checkpoint directory's config.json, with a one-line error for what is missing."""
+    if not directory.is_dir():
+        raise VlarmorError(f"checkpoint directory not found: {directory}")
+    cfg_path = directory / "config.json"
+    if not cfg_path.is_file():
+        raise VlarmorError(f"checkpoint {directory} is missing config.json")
+    try:
+        return json.loads(cfg_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise VlarmorError(f"checkpoint {cfg_path} is not JSON: {exc}") from None
+
+
+def pick_dtype(dtype: str | None, device: str, checkpoint_dtype: str) -> torch.dtype:
+    """``dtype``, else float32 on the CPU and the checkpoint's own elsewhere; checked to run."""
+    torch_dtype = DTYPES.get(dtype or ("float32" if device == "cpu" else checkpoint_dtype))
+    if torch_dtype is None:
+        raise VlarmorError(f"unknown dtype {dtype!r}; known: {', '.join(DTYPES)}")
+    check_dtype(torch_dtype, device)
+    return torch_dtype
+
+
+def assign_checkpoint(build, state: dict[str, torch.Tensor], directory: Path, what: str
+                      ) -> nn.Module:
+    """``build()`` on the meta device with the checkpoint's ``state`` assigned, strictly: a
+    large model is held in memory once."""
+    with torch.device("meta"):
+        model = build()
+    expected = set(model.state_dict())
+    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+    if missing or unexpected:
+        raise VlarmorError(f"checkpoint {directory} does not match {what}: missing "
+                           f"{missing[:3]}, unexpected {unexpected[:3]}")
+    try:
+        model.load_state_dict(state, strict=True, assign=True)
+    except RuntimeError as exc:
+        raise VlarmorError(f"checkpoint {directory} does not match {what}: "
+                           f"{str(exc).splitlines()[-1].strip()}") from None
+    return model
+
+
+def load_tokenizer(directory: Path):
+    from transformers import AutoTokenizer
+    from transformers.utils import logging as hf_logging
+
+    verbosity = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()  # it warns that config.json is not a tokenizer's model
+    try:
+        return AutoTokenizer.from_pretrained(str(directory))
+    except (OSError, ValueError) as exc:
+        raise VlarmorError(f"checkpoint {directory}: its tokenizer does not load: {exc}") from None
+    finally:
+        hf_logging.set_verbosity(verbosity)
+
+
+def build_on(build, device: str, torch_dtype: torch.dtype) -> nn.Module:
+    """``build()`` with random weights made directly on ``device`` in ``torch_dtype``."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch_dtype)
+    try:
+        with torch.device(device):
+            return build()
+    finally:
+        torch.set_default_dtype(previous)
+
+
 def pick_unnorm_key(norm_stats: dict, unnorm_key: str | None, suite: str | None) -> str:
     keys = sorted(norm_stats)
     if unnorm_key is None and suite is not None:
@@ -683,22 +754,13 @@ def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None 
     Parameters are created on the meta device and the checkpoint's tensors assigned, so a
     7B model is held in memory once."""
     require_hf()
-    from transformers import AutoTokenizer
     from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
-    from transformers.utils import logging as hf_logging
 
     directory = Path(directory)
     if kind not in KINDS:
         raise VlarmorError(f"unknown OpenVLA family {kind!r}; known: {', '.join(KINDS)}")
-    if not directory.is_dir():
-        raise VlarmorError(f"checkpoint directory not found: {directory}")
+    cfg = read_config(directory)
     cfg_path = directory / "config.json"
-    if not cfg_path.is_file():
-        raise VlarmorError(f"checkpoint {directory} is missing config.json")
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise VlarmorError(f"checkpoint {cfg_path} is not JSON: {exc}") from None
     stats_path = directory / "dataset_statistics.json"
     if "norm_stats" not in cfg and stats_path.is_file():
         cfg["norm_stats"] = json.loads(stats_path.read_text())
@@ -707,11 +769,7 @@ def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None 
         if key not in cfg:
             raise VlarmorError(f"checkpoint {cfg_path} has no {key!r}")
     key = pick_unnorm_key(cfg["norm_stats"], unnorm_key, suite)
-    torch_dtype = DTYPES.get(dtype or ("float32" if device == "cpu" else
-                                       cfg.get("torch_dtype", "bfloat16")))
-    if torch_dtype is None:
-        raise VlarmorError(f"unknown dtype {dtype!r}; known: {', '.join(DTYPES)}")
-    check_dtype(torch_dtype, device)
+    torch_dtype = pick_dtype(dtype, device, cfg.get("torch_dtype", "bfloat16"))
     if not any((directory / f).is_file() for f in ("tokenizer.json", "tokenizer.model")):
         raise VlarmorError(f"checkpoint {directory} is missing its tokenizer (tokenizer.json)")
     state: dict[str, torch.Tensor] = {}
@@ -724,32 +782,14 @@ def load_openvla(directory: Path, kind: str = "openvla", unnorm_key: str | None 
                           read_safetensors(_oft_file(directory, part), "cpu").items()})
         oft_dims = (len(cfg["norm_stats"][key]["action"]["q01"]),
                     state["proprio_projector.fc1.weight"].shape[1])
-    with torch.device("meta"):
-        model = OpenVLA(cfg, oft_dims)
-    expected = set(model.state_dict())
-    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
-    if missing or unexpected:
-        raise VlarmorError(f"checkpoint {directory} does not match {kind}: missing "
-                           f"{missing[:3]}, unexpected {unexpected[:3]}")
-    try:
-        model.load_state_dict(state, strict=True, assign=True)
-    except RuntimeError as exc:
-        raise VlarmorError(f"checkpoint {directory} does not match {kind}: "
-                           f"{str(exc).splitlines()[-1].strip()}") from None
+    model = assign_checkpoint(lambda: OpenVLA(cfg, oft_dims), state, directory, kind)
     # the rotary frequencies are a non-persistent buffer, not in the checkpoint: computed
     # again after the cast, in float32 as transformers keeps them
     lm = model.language_model.model
     lm.rotary_emb = LlamaRotaryEmbedding(model.language_model.config)
     model = model.to(device=device, dtype=torch_dtype)
     lm.rotary_emb = LlamaRotaryEmbedding(model.language_model.config).to(device)
-    verbosity = hf_logging.get_verbosity()
-    hf_logging.set_verbosity_error()  # it warns that config.json is not a tokenizer's model
-    try:
-        tokenizer = AutoTokenizer.from_pretrained(str(directory))
-    except (OSError, ValueError) as exc:
-        raise VlarmorError(f"checkpoint {directory}: its tokenizer does not load: {exc}") from None
-    finally:
-        hf_logging.set_verbosity(verbosity)
+    tokenizer = load_tokenizer(directory)
     cameras = ("agentview", "wrist")[: int(cfg.get("num_images_in_input", 2))] \
         if kind == "openvla-oft" else ("agentview",)
     chunk = int(cfg.get("num_actions_chunk", 8)) if kind == "openvla-oft" else 1
@@ -835,13 +875,8 @@ def random_policy(kind: str, size: str = "tiny", words: list[str] = (), seed: in
     if kind == "openvla-oft":
         cfg.update(num_images_in_input=2, num_actions_chunk=8)
     torch.manual_seed(seed)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch_dtype)
-    try:
-        with torch.device(device):
-            model = OpenVLA(cfg, (action_dim, proprio_dim) if kind == "openvla-oft" else None)
-    finally:
-        torch.set_default_dtype(previous)
+    model = build_on(lambda: OpenVLA(cfg, (action_dim, proprio_dim) if kind == "openvla-oft"
+                                     else None), device, torch_dtype)
     oft = kind == "openvla-oft"
     return OpenVLAPolicy(model, cfg, word_tokenizer(list(words)), kind, f"{kind}:random-{size}",
                          "random", chunk=8 if oft else 1,
