@@ -66,7 +66,7 @@ def cmd_data(args: argparse.Namespace) -> None:
         from vlarmor.libero_demos import collect_libero
 
         tabletop_only = {"--perturb": args.perturb, "--early-close": args.early_close,
-                         "--camera-jitter": args.camera_jitter}
+                         "--camera-jitter": args.camera_jitter, "--relabel": args.relabel}
         given = [name for name, value in tabletop_only.items() if value]
         if given or args.image_size != 64:
             raise VlarmorError(f"{', '.join(given) or '--image-size'}: tabletop only (LIBERO's "
@@ -85,7 +85,8 @@ def cmd_data(args: argparse.Namespace) -> None:
         if args.suite == "all" or "," in args.suite:
             out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
         summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
-                          args.image_size, args.camera_jitter, args.perturb, args.early_close)
+                          args.image_size, args.camera_jitter, args.perturb, args.early_close,
+                          args.relabel)
         print(json.dumps(summary))
 
 
@@ -553,6 +554,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--camera-jitter", type=float, default=0.0,
                    help="std (m) of the agentview camera's per-episode pose jitter")
+    p.add_argument("--relabel", type=int, default=0,
+                   help="also demonstrate, from each initial state, up to N other tasks whose "
+                        "instruction is true of that scene (spatial, goal)")
     p.add_argument("--env", default="tabletop",
                    help="tabletop or libero (LIBERO's scripted pick-and-place expert, in "
                         "LIBERO's HDF5 layout)")

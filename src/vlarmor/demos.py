@@ -3,7 +3,9 @@
     data                      attrs: env_name, suite, env_args (JSON), problem_info (JSON),
                               total, num_demos, expert_noise, expert_perturb,
                               expert_early_close, seed, vlarmor_version
-    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction
+    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction;
+                              init_state_task where the initial state is another task's,
+                              relabelled (``vlarmor data --relabel``)
       actions      [T, 4]     float64 in [-1, 1], as executed (with the expert's noise)
       expert_actions [T, 4]   the expert's commands before the noise (DART labels)
       rewards      [T]        1.0 on the step that reaches the goal
@@ -37,7 +39,12 @@ import numpy as np
 import vlarmor
 from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
 from vlarmor.envs.tabletop.expert import ScriptedExpert
-from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
+from vlarmor.envs.tabletop.tasks import (
+    INIT_STATES_PER_TASK,
+    Relabelling,
+    load_init_states,
+    relabellings,
+)
 from vlarmor.errors import VlarmorError
 
 
@@ -45,6 +52,7 @@ from vlarmor.errors import VlarmorError
 class Episode:
     task_id: int
     init_state_id: int
+    source_task: int | None = None  # a relabelled scene: the task whose initial state it is
     frames: dict[str, list[np.ndarray]] = field(default_factory=dict)
     actions: list[np.ndarray] = field(default_factory=list)
     labels: list[np.ndarray] = field(default_factory=list)
@@ -71,14 +79,28 @@ def run_expert(
     progress: Callable[[int, int], None] | None = None,
     perturb: float = 0.0,
     early_close: float = 0.0,
+    relabel: int = 0,
 ) -> list[Episode]:
-    """Roll out the expert on the first ``episodes_per_task`` initial states of every task."""
+    """Roll out the expert on the first ``episodes_per_task`` initial states of every task,
+    and on up to ``relabel`` other tasks whose instruction is true of each of those scenes
+    (``tasks.relabellings``, drawn from ``seed``)."""
     tasks = suite_tasks(suite)
     if not 1 <= episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
             f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {episodes_per_task}"
         )
-    todo = [(t.task_id, k) for k in range(episodes_per_task) for t in tasks]
+    if relabel < 0:
+        raise VlarmorError(f"relabel must be at least 0, got {relabel}")
+    own = load_init_states(suite)
+    todo = [Relabelling(t.task_id, t.task_id, k, tuple(range(len(t.objects))),
+                        own[t.task_id][k])
+            for k in range(episodes_per_task) for t in tasks]
+    if relabel:
+        rng = np.random.default_rng([seed, 20261216])
+        for item in list(todo):
+            options = relabellings(suite, item.task_id, item.init_state_id)
+            picks = rng.permutation(len(options))[:relabel]
+            todo += [options[i] for i in sorted(picks)]
     env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size,
                          camera_jitter=camera_jitter)
     expert = ScriptedExpert(env, noise=noise, seed=seed, perturb=perturb,
@@ -91,12 +113,18 @@ def run_expert(
         if not slots:
             return
         batch = [todo.pop(0) for _ in slots]
-        seeds = [seed * 1_000_003 + t * 1000 + k for t, k in batch]
-        env.reset_envs(slots, [t for t, _ in batch], [k for _, k in batch], seeds)
+        # a relabelled scene has its own seed: another camera jitter than its source's
+        seeds = [seed * 1_000_003 + r.task_id * 1000 + r.init_state_id
+                 + (0 if r.task_id == r.source_task else 100_000 * (1 + r.source_task))
+                 for r in batch]
+        env.reset_to_states(slots, [r.task_id for r in batch], [r.state for r in batch],
+                            [r.init_state_id for r in batch], seeds)
         expert.reset(slots)
-        for e, (t, k) in zip(slots, batch, strict=True):
-            running[e] = Episode(t, k, {"agentview_rgb": [], "eye_in_hand_rgb": [],
-                                        "ee_pos": [], "gripper_states": [], "joint_states": []})
+        for e, r in zip(slots, batch, strict=True):
+            running[e] = Episode(r.task_id, r.init_state_id,
+                                 None if r.task_id == r.source_task else r.source_task,
+                                 {"agentview_rgb": [], "eye_in_hand_rgb": [],
+                                  "ee_pos": [], "gripper_states": [], "joint_states": []})
 
     start(list(range(env.num_envs)))
     total = len(todo) + len(running)
@@ -124,7 +152,8 @@ def run_expert(
             if progress:
                 progress(len(finished), total)
         start(done)
-    finished.sort(key=lambda ep: (ep.task_id, ep.init_state_id))
+    finished.sort(key=lambda ep: (ep.task_id, ep.source_task is not None,
+                                  ep.source_task or 0, ep.init_state_id))
     return finished
 
 
@@ -145,6 +174,8 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> i
             g.attrs["num_samples"] = n
             g.attrs["task_id"] = ep.task_id
             g.attrs["init_state_id"] = ep.init_state_id
+            if ep.source_task is not None:  # the initial state is this task's, relabelled
+                g.attrs["init_state_task"] = ep.source_task
             g.attrs["language_instruction"] = tasks[ep.task_id].instruction
             g.create_dataset("actions", data=np.asarray(ep.actions, np.float64))
             g.create_dataset("expert_actions", data=np.asarray(ep.labels, np.float64))
@@ -195,6 +226,7 @@ def collect(
     camera_jitter: float = 0.0,
     perturb: float = 0.0,
     early_close: float = 0.0,
+    relabel: int = 0,
 ) -> dict:
     """Roll out the expert and write the demonstrations; returns a summary."""
     t0 = time.time()
@@ -206,10 +238,11 @@ def collect(
               file=sys.stderr, flush=True)
 
     episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, camera_jitter,
-                          progress=progress, perturb=perturb, early_close=early_close)
+                          progress=progress, perturb=perturb, early_close=early_close,
+                          relabel=relabel)
     print(file=sys.stderr)
     meta = {"expert_noise": noise, "expert_perturb": perturb, "expert_early_close": early_close,
-            "seed": seed,
+            "seed": seed, "relabel": relabel,
             "image_size": image_size, "camera_jitter": camera_jitter}
     written = write_hdf5(out, suite, episodes, meta)
     return {

@@ -230,20 +230,44 @@ class TabletopVecEnv:
     ) -> dict[str, np.ndarray]:
         """Reset some environments to given tasks and initial states; the others keep going.
         The seed draws the episode's randomness (the camera jitter)."""
+        if len(task_ids) != len(init_state_ids):
+            raise VlarmorError("a reset needs one task, initial state and seed per env")
+        states = []
+        for t, k in zip(task_ids, init_state_ids, strict=True):
+            task = get_task(self.suite, int(t))
+            known = load_init_states(self.suite)[task.task_id]
+            if not 0 <= int(k) < len(known):
+                raise VlarmorError(
+                    f"unknown initial state {k!r} for task {task.name}; "
+                    f"there are {len(known)} (0..{len(known) - 1})"
+                )
+            states.append(known[int(k)])
+        return self.reset_to_states(env_ids, task_ids, states, init_state_ids, seeds)
+
+    def reset_to_states(
+        self,
+        env_ids: Sequence[int],
+        task_ids: Sequence[int],
+        states: Sequence[dict],
+        init_state_ids: Sequence[int],
+        seeds: Sequence[int],
+    ) -> dict[str, np.ndarray]:
+        """Reset some environments to given tasks from explicit initial states (another
+        task's scene, relabelled: ``tasks.relabellings``); ``init_state_ids`` name the scene
+        the state came from."""
         env_ids = list(env_ids)
-        if not (len(env_ids) == len(task_ids) == len(init_state_ids) == len(seeds)):
-            raise VlarmorError("reset_envs needs one task, initial state and seed per env")
-        for e, t, k, s in zip(env_ids, task_ids, init_state_ids, seeds, strict=True):
+        if not (len(env_ids) == len(task_ids) == len(states) == len(init_state_ids)
+                == len(seeds)):
+            raise VlarmorError("a reset needs one task, initial state and seed per env")
+        for e, t, state, k, s in zip(env_ids, task_ids, states, init_state_ids, seeds,
+                                     strict=True):
             if not 0 <= e < self.num_envs:
                 raise VlarmorError(f"env index {e} out of range 0..{self.num_envs - 1}")
             task = get_task(self.suite, int(t))
-            states = load_init_states(self.suite)[task.task_id]
-            if not 0 <= int(k) < len(states):
-                raise VlarmorError(
-                    f"unknown initial state {k!r} for task {task.name}; "
-                    f"there are {len(states)} (0..{len(states) - 1})"
-                )
-            self._load_state(e, task, int(k), states[int(k)], np.random.default_rng(int(s)))
+            if len(state["objects"]) != len(task.objects):
+                raise VlarmorError(f"a state of {len(state['objects'])} objects for task "
+                                   f"{task.name}, which has {len(task.objects)}")
+            self._load_state(e, task, int(k), state, np.random.default_rng(int(s)))
         self._render_and_observe()
         return self._obs
 

@@ -267,6 +267,80 @@ def load_init_states(suite: str) -> tuple[tuple[dict, ...], ...]:
     return tuple(tuple(t["init_states"]) for t in data["tasks"])
 
 
+@dataclass(frozen=True)
+class Relabelling:
+    """Task ``task_id``'s instruction, true of the initial state ``init_state_id`` of task
+    ``source_task`` once the identical objects in ``slots`` are exchanged: ``state`` is that
+    initial state with its slots reordered (``slots[i]``: the source slot now in slot i)."""
+
+    task_id: int
+    source_task: int
+    init_state_id: int
+    slots: tuple[int, ...]
+    state: dict
+
+
+def _identical_swaps(objects: tuple[str, ...]) -> list[tuple[int, ...]]:
+    """The slot orders that exchange two identical objects (spatial's two black bowls),
+    the identity first."""
+    n = len(objects)
+    orders = [tuple(range(n))]
+    for i in range(n):
+        for j in range(i + 1, n):
+            if objects[i] == objects[j]:
+                order = list(range(n))
+                order[i], order[j] = j, i
+                orders.append(tuple(order))
+    return orders
+
+
+def _reordered(state: dict, order: tuple[int, ...]) -> dict:
+    where = {src: dst for dst, src in enumerate(order)}
+    objects = []
+    for src in order:
+        x, y, z, yaw, rest = state["objects"][src]
+        objects.append([x, y, z, yaw, where[rest] if rest >= 0 else -1])
+    return {"objects": objects, "gripper": list(state["gripper"])}
+
+
+def _holds(task: Task, state: dict) -> bool:
+    """Whether ``state`` is a valid initial state of ``task``: its stacking, its constraint,
+    and its goal not already met. Tasks whose layout is made by an arrangement (``between``)
+    have no checkable condition and hold for no other task's state."""
+    if task.arrange is not None:
+        return False
+    rest = [o[4] for o in state["objects"]]
+    if any(rest[i] != j for i, j in task.stacked):
+        return False
+    pos = np.array([o[:2] for o in state["objects"]])
+    if task.constraint is not None and not task.constraint(pos):
+        return False
+    return not _initially_satisfied(task, pos)
+
+
+def relabellings(suite: str, task_id: int, init_state_id: int) -> list[Relabelling]:
+    """Every other instruction of the suite that is true of one initial state (hindsight
+    relabelling): the same scene, demonstrated for another task, so that the demonstrations
+    show the instruction, not the scene alone, deciding what to do. In spatial one scene
+    serves "the bowl on the left" and, with the bowls exchanged, "the bowl on the right"; in
+    goal every task starts from the same layout."""
+    tasks = suite_tasks(suite)
+    source = get_task(suite, task_id)
+    states = load_init_states(suite)[task_id]
+    if not 0 <= init_state_id < len(states):
+        raise VlarmorError(f"unknown initial state {init_state_id} for task {source.name}")
+    out = []
+    for task in tasks:
+        if task.task_id == task_id or task.objects != source.objects:
+            continue
+        for order in _identical_swaps(source.objects):
+            state = _reordered(states[init_state_id], order)
+            if _holds(task, state):
+                out.append(Relabelling(task.task_id, task_id, init_state_id, order, state))
+                break
+    return out
+
+
 def main() -> None:
     INIT_STATE_DIR.mkdir(exist_ok=True)
     for suite in SUITES:
