@@ -16,6 +16,7 @@ from vlarmor.cli import main
         (["render", "--suite", "kitchen"], "kitchen"),
         (["render", "--suite", "goal", "--tasks", "3,12"], "unknown task 12"),
         (["data", "--suite", "spatial", "--episodes-per-task", "0", "--out", "x.hdf5"], "got 0"),
+        (["data", "--suite", "spatial", "--relabel", "-1", "--out", "x.hdf5"], "got -1"),
         (["render", "--patch-pose", "0.9,0,0,10"], "off the table"),
         (["render", "--patch-pose", "a,b"], "a,b"),
         (["render", "--patch", "missing.png"], "missing.png"),

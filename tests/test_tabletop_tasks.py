@@ -5,9 +5,15 @@ import json
 import numpy as np
 import pytest
 
-from vlarmor.envs.tabletop import SUITES, TabletopVecEnv, scene, suite_tasks
+from vlarmor.envs.tabletop import SUITES, TabletopVecEnv, physics, scene, suite_tasks
 from vlarmor.envs.tabletop.expert import ScriptedExpert
-from vlarmor.envs.tabletop.tasks import INIT_STATE_DIR, generate_init_states, load_init_states
+from vlarmor.envs.tabletop.tasks import (
+    INIT_STATE_DIR,
+    generate_init_states,
+    load_init_states,
+    relabellings,
+)
+from vlarmor.errors import VlarmorError
 
 
 def test_shipped_initial_states_are_the_generated_ones():
@@ -21,8 +27,6 @@ def test_initial_states_are_valid(suite):
     for k in (0, 17, 49):
         env.reset(seed=0, options={"task_ids": list(range(10)), "init_state_ids": [k] * 10})
         out = np.zeros(10, bool)
-        from vlarmor.envs.tabletop import physics
-
         physics.satisfied(env._goals, env._obj_pos, env._rest_on, env._held,
                           physics.REGION_ARRAY, out)
         assert not out.any(), "no task starts solved"
@@ -105,3 +109,57 @@ def test_early_close_rate_is_checked():
     env = TabletopVecEnv("object", num_envs=1)
     with pytest.raises(ValueError, match="early-close rate"):
         ScriptedExpert(env, early_close=-0.1)
+
+
+def test_a_spatial_scene_relabelled_exchanges_the_bowls_where_the_relation_says():
+    left, right = suite_tasks("spatial")[:2]
+    original = load_init_states("spatial")[0][0]
+    (to_right,) = [r for r in relabellings("spatial", 0, 0) if r.task_id == 1]
+    assert (to_right.source_task, to_right.init_state_id) == (0, 0)
+    assert to_right.slots == (1, 0, 2, 3, 4, 5)
+    moved = to_right.state["objects"]
+    assert moved[0] == original["objects"][1] and moved[1] == original["objects"][0]
+    assert moved[2:] == original["objects"][2:]
+    xy = np.array([o[:2] for o in moved])
+    assert right.constraint(xy) and not left.constraint(xy)
+
+
+def test_relabellings_are_valid_initial_states_of_their_task():
+    for k in (0, 9):
+        for source in range(10):
+            for r in relabellings("spatial", source, k):
+                task = suite_tasks("spatial")[r.task_id]
+                assert r.task_id != source and task.arrange is None
+                xy = np.array([o[:2] for o in r.state["objects"]])
+                assert task.constraint is None or task.constraint(xy)
+                rest = [o[4] for o in r.state["objects"]]
+                assert all(rest[i] == j for i, j in task.stacked)
+    # the scene of "the bowl on the wooden box": the bowl still rests on the box, renumbered
+    for r in relabellings("spatial", 7, 0):
+        bowl = r.slots.index(0)
+        assert r.state["objects"][bowl][4] == 5
+
+
+def test_goal_scenes_serve_every_other_goal_and_object_scenes_none():
+    assert sorted(r.task_id for r in relabellings("goal", 3, 0)) == [0, 1, 2, 4, 5, 6, 7, 8, 9]
+    assert relabellings("object", 0, 0) == []  # each task has its own objects
+    with pytest.raises(VlarmorError, match="unknown initial state 50"):
+        relabellings("spatial", 0, 50)
+
+
+def test_a_relabelled_scene_starts_unsolved_and_the_expert_solves_it():
+    items = [r for t in range(10) for r in relabellings("spatial", t, 2)][:20]
+    env = TabletopVecEnv("spatial", num_envs=len(items))
+    env.reset_to_states(range(len(items)), [r.task_id for r in items],
+                        [r.state for r in items], [r.init_state_id for r in items],
+                        list(range(len(items))))
+    out = np.zeros(len(items), bool)
+    physics.satisfied(env._goals, env._obj_pos, env._rest_on, env._held,
+                      physics.REGION_ARRAY, out)
+    assert not out.any()
+    assert [t.task_id for t in env.tasks] == [r.task_id for r in items]
+    expert = ScriptedExpert(env, noise=0.1, seed=0)
+    expert.reset(list(range(len(items))))
+    while env.step(expert.act())[4]["active"].any():
+        pass
+    assert env._success.all(), np.flatnonzero(~env._success)

@@ -72,3 +72,28 @@ def test_demos_record_where_the_moved_object_is(demos):
             states, where = g["states"][:], g["target_pos"][:]
             assert np.allclose(where, states[:, 4 * slot : 4 * slot + 3])
 
+
+
+def test_relabelled_demonstrations_name_the_scene_they_start_from(tmp_path):
+    from vlarmor.envs.tabletop import suite_tasks
+    from vlarmor.envs.tabletop.tasks import load_init_states
+
+    path = tmp_path / "spatial.hdf5"
+    summary = collect("spatial", 1, path, noise=0.1, relabel=2)
+    tasks, states = suite_tasks("spatial"), load_init_states("spatial")
+    with h5py.File(path) as f:
+        assert f["data"].attrs["relabel"] == 2
+        demos = [(dict(g.attrs), g["states"][0]) for g in f["data"].values()]
+    assert summary["demos_written"] == len(demos) > 10
+    own = [a for a, _ in demos if "init_state_task" not in a]
+    relabelled = [(a, s) for a, s in demos if "init_state_task" in a]
+    assert sorted(a["task_id"] for a in own) == list(range(10))
+    assert 10 < len(relabelled) <= 20
+    for attrs, first in relabelled:
+        task, source = int(attrs["task_id"]), int(attrs["init_state_task"])
+        assert task != source
+        assert attrs["language_instruction"] == tasks[task].instruction
+        # the scene as recorded is the source's initial state, the bowls perhaps exchanged
+        xy = first[: 4 * len(tasks[task].objects)].reshape(-1, 4)[:, :2]
+        shipped = np.array([o[:2] for o in states[source][0]["objects"]])
+        assert np.allclose(np.sort(xy, axis=0), np.sort(shipped, axis=0), atol=1e-4)
