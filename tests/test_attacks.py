@@ -10,18 +10,10 @@ from safetensors.torch import load_file
 
 from vlarmor.attacks import optimise
 from vlarmor.attacks.optimise import METHODS, AttackConfig, attack
-from vlarmor.demos import collect
 from vlarmor.envs.tabletop import suite_tasks
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
-    collect("goal", 1, path, noise=0.1)
-    return str(path)
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ from vlarmor.defenses.objectives import (
     language_mask,
     pcad_loss,
 )
-from vlarmor.demos import collect
 from vlarmor.errors import VlarmorError
 from vlarmor.policies import load_policy
 
@@ -98,13 +97,6 @@ def test_ablation_weights():
             DefenseConfig("sarf", "tiny-ar", [], "x", **bad)
     with pytest.raises(VlarmorError, match="unknown defense"):
         DefenseConfig("magic", "tiny-ar", [], "x")
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
-    collect("goal", 1, path, noise=0.1)
-    return str(path)
 
 
 def _cfg(method, demos, out, **kw):

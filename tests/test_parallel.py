@@ -12,16 +12,8 @@ import torch
 
 pytest.importorskip("accelerate")
 
-from vlarmor.demos import collect  # noqa: E402
 from vlarmor.parallel import DataParallel, take  # noqa: E402
 from vlarmor.patch import sample_placements  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
-    collect("goal", 1, path, noise=0.1)
-    return str(path)
 
 
 def _free_port() -> int:

@@ -15,7 +15,6 @@ pytest.importorskip("transformers")
 from vlarmor.attacks.optimise import METHODS, AttackConfig, attack  # noqa: E402
 from vlarmor.cli import main  # noqa: E402
 from vlarmor.defenses.finetune import DefenseConfig, defend  # noqa: E402
-from vlarmor.demos import collect  # noqa: E402
 from vlarmor.envs.tabletop import suite_tasks  # noqa: E402
 from vlarmor.errors import VlarmorError  # noqa: E402
 from vlarmor.policies import load_policy  # noqa: E402
@@ -37,13 +36,6 @@ def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("pi0") / "pi0"
     random_policy("tiny", words, seed=0, action_dim=4, state_dim=5).save(path)
     return path
-
-
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
-    collect("goal", 1, path, noise=0.1)
-    return str(path)
 
 
 def _inputs(policy, b=2, grad=False):

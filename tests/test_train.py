@@ -12,13 +12,6 @@ from vlarmor.policies import load_policy
 from vlarmor.train import TrainConfig, flow_times, train
 
 
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    path = tmp_path_factory.mktemp("demos") / "goal.hdf5"
-    collect("goal", 1, path, noise=0.1)
-    return str(path)
-
-
 @pytest.mark.parametrize("policy", ["tiny-ar", "tiny-oft", "tiny-flow"])
 def test_trains_and_loads(policy, demos, tmp_path):
     out = train(TrainConfig(policy, [demos], str(tmp_path / policy), steps=3, batch_size=8))
