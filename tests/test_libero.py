@@ -182,6 +182,55 @@ def test_the_grasp_moves_along_the_object_away_from_a_tall_neighbour():
     assert libero.clearest_grasp_x(pos, lo, hi, 0.03, [low]) == 0.0
 
 
+def _walls(centre: np.ndarray, inner: tuple[float, float], yaw: float) -> libero.OrientedBoxes:
+    """Four 1 cm walls, 10 cm high, around an inside of ``inner`` (along its own x and y)
+    turned by ``yaw`` about the vertical: a drawer."""
+    rot = libero.yaw_matrix(yaw)
+    centres, halves = [], []
+    for axis, other in ((0, 1), (1, 0)):
+        for side in (-1, 1):
+            offset = np.zeros(3)
+            offset[axis] = side * (inner[axis] / 2 + 0.005)
+            half = np.full(3, 0.05)
+            half[axis], half[other] = 0.005, inner[other] / 2 + 0.01
+            centres.append(centre + rot @ (offset + [0, 0, 0.05]))
+            halves.append(half)
+    return libero.OrientedBoxes(np.array(centres), np.repeat(rot[None], 4, 0), np.array(halves))
+
+
+def test_oriented_boxes_count_the_points_inside_them():
+    boxes = libero.OrientedBoxes(np.zeros((1, 3)), libero.yaw_matrix(np.pi / 4)[None],
+                                 np.array([[0.1, 0.01, 0.1]]))
+    points = np.array([[0.05, 0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.0, 0.2]])
+    assert boxes.count_inside(points) == 1  # along the turned long side only
+
+
+def test_rotations_round_trip():
+    q = np.array([0.9996, 0.0003, -0.0283, -0.0003])  # the hand pointing down, as it starts
+    r = libero.quat_to_matrix(q)
+    assert np.allclose(r @ r.T, np.eye(3), atol=1e-9) and np.linalg.det(r) == pytest.approx(1)
+    turn = np.array([0.0, 0.0, 0.7])
+    assert np.allclose(libero.matrix_to_axis_angle(libero.yaw_matrix(0.7)), turn)
+    assert np.allclose(libero.matrix_to_axis_angle(np.eye(3)), 0)
+
+
+def test_a_bowl_is_taken_by_the_rim_where_the_hand_clears_a_turned_drawer():
+    centre = np.zeros(3)
+    free = libero.OrientedBoxes(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)))
+    offset, yaw = libero.clearest_rim_grasp(centre, 0.04, free, 0.01)
+    assert np.allclose(offset, [0, 0.04, 0]) and yaw == 0  # the +y rim, the hand as it is
+    # a drawer 20 cm by 14 cm inside, its long side turned 30 degrees from x: the fingers
+    # must close along that side, where there is room for the outer one
+    drawer = _walls(centre, (0.20, 0.14), np.radians(30))
+    offset, yaw = libero.clearest_rim_grasp(centre, 0.04, drawer, 0.01)
+    direction = np.degrees(np.arctan2(offset[1], offset[0])) % 180
+    assert direction == pytest.approx(30) and np.degrees(yaw) == pytest.approx(-60)
+    assert np.linalg.norm(offset) == pytest.approx(0.04)
+    # the hand as it starts would put a finger into the short side's wall
+    hand = libero.hand_points() + [0, 0.04, 0]
+    assert drawer.count_inside(hand[hand[:, 2] > 0.01]) > 0
+
+
 def _cfg(**kw):
     return EvalConfig("open-gripper", SUITE, episodes_per_task=1, seeds=[0, 1], num_envs=2,
                       env="libero", max_steps=3, task_ids=[0, 1], **kw)

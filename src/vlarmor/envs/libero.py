@@ -61,6 +61,40 @@ def require_libero() -> None:
 
 
 @dataclass(frozen=True)
+class OrientedBoxes:
+    """Boxes in the world: centres [G, 3], rotations [G, 3, 3] (columns: the box's axes),
+    half sizes along those axes [G, 3]."""
+
+    centre: np.ndarray
+    rot: np.ndarray
+    half: np.ndarray
+
+    def count_inside(self, points: np.ndarray) -> int:
+        """How many of ``points`` [P, 3] lie inside at least one box."""
+        local = np.einsum("gpi,gij->gpj", points[None] - self.centre[:, None], self.rot)
+        return int((np.abs(local) <= self.half[:, None]).all(-1).any(0).sum())
+
+
+def _body(m, name: str) -> int:
+    """The root body of object ``name`` (LIBERO names it NAME_main, fixtures NAME), -1 if
+    there is none."""
+    import mujoco
+
+    root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name + "_main")
+    return root if root >= 0 else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def _subtree(m, root: int) -> np.ndarray:
+    """Which bodies are ``root`` or its descendants (parents come first in MuJoCo)."""
+    inside = np.zeros(m.nbody, bool)
+    if root < 0:
+        return inside
+    for b in range(m.nbody):
+        inside[b] = b == root or (b > 0 and inside[m.body_parentid[b]])
+    return inside
+
+
+@dataclass(frozen=True)
 class LiberoTask:
     suite: str
     task_id: int
@@ -335,10 +369,27 @@ class LiberoVecEnv:
         """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""
         return self._envs[e].sim.get_state().flatten()
 
+    def obstacles(self, e: int, held: str) -> OrientedBoxes:
+        """The colliding geoms of slot ``e``'s scene outside the robot and the object
+        ``held`` (and its parts), each as the oriented box around it in its own frame: a
+        drawer turned on the table keeps its walls where they are (an axis-aligned box around
+        a turned wall would cover the drawer's inside)."""
+        import mujoco
+
+        sim = self._envs[e].sim
+        m, d = sim.model._model, sim.data._data
+        inside = _subtree(m, _body(m, held))
+        geoms = [g for g in range(m.ngeom)
+                 if m.geom_contype[g] | m.geom_conaffinity[g] and not inside[m.geom_bodyid[g]]
+                 and not mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]
+                                           ).startswith(("robot0_", "gripper0_", "mount0_"))]
+        rot = d.geom_xmat[geoms].reshape(-1, 3, 3)
+        centre = d.geom_xpos[geoms] + np.einsum("gij,gj->gi", rot, m.geom_aabb[geoms, :3])
+        return OrientedBoxes(centre.copy(), rot.copy(), m.geom_aabb[geoms, 3:].copy())
+
     def object_boxes(self, e: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """World-aligned boxes (low and high corners) around the colliding geoms of every
         object slot ``e`` observes (the ``NAME_pos`` keys): the expert's privileged shapes."""
-        import mujoco
 
         sim = self._envs[e].sim
         m, d = sim.model._model, sim.data._data
@@ -348,14 +399,10 @@ class LiberoVecEnv:
             name = key.removesuffix("_pos")
             if not key.endswith("_pos") or "_to_" in key or name.startswith("robot0"):
                 continue
-            root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name + "_main")
-            if root < 0:
-                root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            root = _body(m, name)
             if root < 0:
                 continue
-            inside = np.zeros(m.nbody, bool)
-            for b in range(m.nbody):  # the body and its descendants (parents come first)
-                inside[b] = b == root or (b > 0 and inside[m.body_parentid[b]])
+            inside = _subtree(m, root)
             pts = [d.geom_xpos[g] + (m.geom_aabb[g][:3] + m.geom_aabb[g][3:] * corners)
                    @ d.geom_xmat[g].reshape(3, 3).T
                    for g in range(m.ngeom)
@@ -389,6 +436,66 @@ PALM = ((-0.03, 0.039), (-0.105, 0.105), 0.024)
 FINGERS = ((-0.012, 0.014), (0.032, 0.068), -0.013)
 
 
+HAND_RISE = 0.04  # how far up from its lowest point each part of the hand is sampled
+
+
+def hand_points(step: float = 0.005) -> np.ndarray:
+    """Points [P, 3] filling the palm and both fingers (``PALM``, ``FINGERS``) in the hand's
+    frame at its grasp point, every ``step``, from each part's lowest point up ``HAND_RISE``."""
+    (fx0, fx1), (fy0, fy1), fz = FINGERS
+    parts = [PALM, ((fx0, fx1), (fy0, fy1), fz), ((fx0, fx1), (-fy1, -fy0), fz)]
+    out = []
+    for (x0, x1), (y0, y1), z0 in parts:
+        axes = [np.linspace(a, b, max(2, round((b - a) / step) + 1)) for a, b in
+                ((x0, x1), (y0, y1), (z0, z0 + HAND_RISE))]
+        out.append(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) -> rotation matrix."""
+    x, y, z, w = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_axis_angle(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> axis * angle (angles below 180 degrees)."""
+    angle = float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-8:
+        return np.zeros(3)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return axis / (2 * np.sin(angle)) * angle
+
+
+def clearest_rim_grasp(centre: np.ndarray, radius: float, obstacles: OrientedBoxes,
+                       floor: float) -> tuple[np.ndarray, float]:
+    """Where on a bowl's rim to take it, as the offset from its centre ``centre``, and the
+    hand's yaw for it (radians; 0 is the hand as it starts, fingers closing along y). The
+    fingers close along the radius through the grasp point, ``radius`` from the centre; of the
+    rim points every 15 degrees, the one where the fewest points of the hand
+    (``hand_points``) fall inside the ``obstacles``, counting only points above ``floor``
+    (what the bowl stands on is not in the way); among ties the smallest turn of the hand,
+    then the +y side. A bowl in a drawer is taken across the drawer's longer inside."""
+    hand = hand_points()
+    best = None
+    for deg in range(0, 360, 15):
+        yaw = (deg - 90 + 90) % 180 - 90  # the hand is symmetric under a half turn
+        phi = np.radians(deg)
+        grasp = np.asarray(centre, np.float64) + radius * np.array([np.cos(phi), np.sin(phi), 0])
+        pts = grasp + hand @ yaw_matrix(np.radians(yaw)).T
+        key = (obstacles.count_inside(pts[pts[:, 2] > floor]), abs(yaw), abs(deg - 90))
+        if best is None or key < best[0]:
+            best = (key, grasp - centre, np.radians(yaw))
+    return best[1], float(best[2])
+
+
 def clearest_grasp_x(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float,
                      others: list[tuple[np.ndarray, np.ndarray]]) -> float:
     """Where along x to grasp an object at ``pos`` with box ``lo``..``hi`` (1.5 cm in from
@@ -419,7 +526,9 @@ class LiberoExpert:
     goal (the first ``In`` / ``On`` predicate): above the object, down until the fingers stop,
     close, lift 25 cm above where the object stood, over the target, down to 15 cm above it
     (into a container) or 6 cm (onto something), open.
-    Bowls are taken by the rim (4 cm off their centre along the fingers' closing axis).
+    Bowls are taken by the rim, 4 cm off their centre along the fingers' closing axis, on the
+    side where the hand clears the scene best (``clearest_rim_grasp``), the hand turned about
+    the vertical to close along that radius; the hand holds that orientation throughout.
     Everything else is taken from the top: the fingertips go no lower than ``TOP_DEPTH`` below
     the object's top (a tall bottle would otherwise meet the palm and be knocked aside), at
     the point along the object's length (the axis across the fingers) where the hand, 21 cm
@@ -432,6 +541,8 @@ class LiberoExpert:
     GAIN = 2.0 / 0.05
     TOP_DEPTH = 0.035
     DESCENT = 0.4
+    ROT_GAIN = 2.0 / 0.5  # twice the orientation error, as the translation (1 asks 0.5 rad)
+    ROT_TOL = 0.05  # radians: turned enough to descend
 
     def __init__(self, env: LiberoVecEnv) -> None:
         self.env = env
@@ -444,6 +555,7 @@ class LiberoExpert:
         self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
         self.grasp = [np.zeros(3)] * n  # the grasp point relative to the object's position
         self.top = [0.0] * n  # the object's top relative to its position
+        self.orientation = [np.eye(3)] * n  # the hand's orientation to hold, world frame
 
     def reset(self, env_ids: list[int]) -> None:
         for e in env_ids:
@@ -459,13 +571,17 @@ class LiberoExpert:
             boxes = self.env.object_boxes(e)
             lo, hi = boxes.get(obj, (pos, pos))
             self.top[e] = float(hi[2] - pos[2])
+            yaw = 0.0
             if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
-                self.grasp[e] = np.array([0.0, self.RIM, 0.0])
+                self.grasp[e], yaw = clearest_rim_grasp(pos, self.RIM,
+                                                        self.env.obstacles(e, obj), pos[2] + 0.01)
             else:
                 z = max(0.0, self.top[e] - self.TOP_DEPTH)
                 others = [b for name, b in boxes.items() if name not in (obj, target)]
                 x = clearest_grasp_x(pos, lo, hi, pos[2] + z, others)
                 self.grasp[e] = np.array([x - pos[0], 0.0, z])
+            hand = quat_to_matrix(self.env.raw[e]["robot0_eef_quat"])
+            self.orientation[e] = yaw_matrix(yaw) @ hand
 
     def _target(self, obs: dict, name: str) -> np.ndarray:
         body = name.removesuffix("_contain_region")
@@ -500,18 +616,25 @@ class LiberoExpert:
                     "carry": np.array([g[0], g[1], lift_z]),
                     "lower": np.array([g[0], g[1], g[2] + self.drop[e]])}[phase]
         err = goal - eef
+        # the controller's orientation command is a rotation applied to the hand's current
+        # orientation in the world frame
+        turn = matrix_to_axis_angle(
+            self.orientation[e] @ quat_to_matrix(obs["robot0_eef_quat"]).T)
         action = np.zeros(7)
         action[:3] = np.clip(err * self.GAIN, -1.0, 1.0)
+        action[3:6] = np.clip(turn * self.ROT_GAIN, -1.0, 1.0)
         if phase == "descend":
             action[2] = max(action[2], -self.DESCENT)
         action[6] = grip
-        self._advance(e, err, eef)
+        self._advance(e, err, eef, float(np.linalg.norm(turn)))
         return action
 
-    def _advance(self, e: int, err: np.ndarray, eef: np.ndarray) -> None:
+    def _advance(self, e: int, err: np.ndarray, eef: np.ndarray, turn: float) -> None:
         phase = self.phase[e]
         tol = 0.02 if phase in ("lift", "carry") else 0.01
-        if phase in ("approach", "descend", "lift", "carry", "lower") and np.abs(err).max() < tol:
+        turned = phase != "approach" or turn < self.ROT_TOL  # descend once turned
+        if (phase in ("approach", "descend", "lift", "carry", "lower")
+                and np.abs(err).max() < tol and turned):
             self.phase[e] = GRASP_PHASES[GRASP_PHASES.index(phase) + 1]
             self.timer[e] = 0
         elif phase in ("close", "release"):
