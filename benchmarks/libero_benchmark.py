@@ -3,9 +3,10 @@ and libero_spatial, 5 episodes per task). Not named libero.py: this folder is on
 path, and that name would hide the libero package.
 
 Trial k of each task starts from the suite's initial state k, after the protocol's 10 wait
-steps, with the protocol's step limit; success is the environment's own done flag. Writes
-``benchmarks/results/libero.json`` (``expert_success``; a tiny-ar trained on the expert's
-demonstrations is measured by ``libero_policy.py``, Ray by ``ray_eval.py``).
+steps, with the protocol's step limit; success is the environment's own done flag. No camera
+is rendered: the expert reads the simulator's state, and rendering does not change the
+physics. Writes ``benchmarks/results/libero.json`` (``expert_success``; a tiny-ar trained on
+the expert's demonstrations is measured by ``libero_policy.py``, Ray by ``ray_eval.py``).
 
     python benchmarks/libero_benchmark.py --suites libero_object,libero_spatial \
         --episodes-per-task 5
@@ -27,7 +28,7 @@ from vlarmor.envs.libero import LiberoExpert, LiberoVecEnv, suite_tasks  # noqa:
 
 
 def expert_success(suite: str, episodes_per_task: int) -> dict:
-    env = LiberoVecEnv(suite, 1, image_size=64)
+    env = LiberoVecEnv(suite, 1, render=False)  # the expert reads the simulator's state
     expert = LiberoExpert(env)
     per_task, steps = {}, []
     t0 = time.time()
@@ -61,7 +62,8 @@ def main() -> None:
                       "episodes": {s: args.episodes_per_task * len(r["tasks"])
                                    for s, r in results.items()}},
            {"expert": results, "protocol": "OpenVLA's: 10 wait steps, the suite's step "
-            "limit, trial k from initial state k; frames rendered at 256"})
+            "limit, trial k from initial state k; no camera rendered (the expert reads "
+            "the simulator's state)"})
 
 
 if __name__ == "__main__":

@@ -154,6 +154,26 @@ def test_an_initial_state_restores_the_same_episode_and_steps():
         env.close()
 
 
+def test_without_rendering_the_simulation_steps_the_same():
+    action = np.array([[0.5, -0.3, 0.2, 0, 0, 0.1, -1.0]])
+    states = []
+    for render in (True, False):
+        env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=3, render=render)
+        try:
+            env.reset_envs([0], [1], [2], [5])
+            env.step(action)
+            env.step(action)
+            states.append((env.sim_state(0), env.observation["joint_states"].copy(),
+                           env.observation["agentview_rgb"].max()))
+        finally:
+            env.close()
+    np.testing.assert_array_equal(states[0][0], states[1][0])
+    np.testing.assert_array_equal(states[0][1], states[1][1])
+    assert states[0][2] > 0 and states[1][2] == 0  # black frames, not stale ones
+    with pytest.raises(VlarmorError, match="render=True"):
+        libero.LiberoVecEnv(SUITE, 1, physical_patch=True, render=False)
+
+
 def test_object_boxes_and_the_experts_grasp_below_a_tall_objects_top():
     env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=2)
     try:

@@ -230,11 +230,17 @@ class LiberoVecEnv:
 
     def __init__(self, suite: str, num_envs: int, image_size: int = 224,
                  max_steps: int | None = None, physical_patch: bool = False,
-                 center_crop: bool = False, fast_render: bool = False) -> None:
+                 center_crop: bool = False, fast_render: bool = False,
+                 render: bool = True) -> None:
         """``physical_patch``: every slot's scene carries the patch plane
         (``libero_patch``), hidden until ``place_patch``. ``center_crop`` and
-        ``fast_render``: the protocol's options (the module's docstring)."""
+        ``fast_render``: the protocol's options (the module's docstring). ``render=False``:
+        no camera is rendered and the frames stay black, for what reads only the simulator's
+        state (the expert); the physics is the same, several times faster on a CPU."""
+        if physical_patch and not render:
+            raise VlarmorError("a physical patch is seen only in rendered frames: render=True")
         self.suite, self.num_envs, self.image_size = suite, num_envs, image_size
+        self.render = render
         self.physical_patch = physical_patch
         self.center_crop, self.fast_render = center_crop, fast_render
         self._planes: list = [None] * num_envs
@@ -259,7 +265,8 @@ class LiberoVecEnv:
                 self._envs[e].close()
             self._envs[e] = OffScreenRenderEnv(bddl_file_name=self.tasks[task_id].bddl,
                                                camera_heights=RENDER_SIZE,
-                                               camera_widths=RENDER_SIZE)
+                                               camera_widths=RENDER_SIZE,
+                                               use_camera_obs=self.render)
             self._task_of[e] = task_id
             # robosuite passes the MJCF through this on every hard reset, the first included
             self._envs[e].env.set_xml_processor(self._process_xml)
@@ -281,8 +288,9 @@ class LiberoVecEnv:
 
     def _store(self, e: int, obs: dict) -> None:
         self.raw[e] = obs
-        self.observation["agentview_rgb"][e] = self._frame(obs["agentview_image"])
-        self.observation["wrist_rgb"][e] = self._frame(obs["robot0_eye_in_hand_image"])
+        if self.render:
+            self.observation["agentview_rgb"][e] = self._frame(obs["agentview_image"])
+            self.observation["wrist_rgb"][e] = self._frame(obs["robot0_eye_in_hand_image"])
         self.observation["joint_states"][e] = state_of(obs)
 
     def reset_envs(self, env_ids: list[int], task_ids: list[int], init_state_ids: list[int],
