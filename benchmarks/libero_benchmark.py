@@ -9,12 +9,15 @@ physics. Writes ``benchmarks/results/libero.json`` (``expert_success``; a tiny-a
 the expert's demonstrations is measured by ``libero_policy.py``, Ray by ``ray_eval.py``).
 
     python benchmarks/libero_benchmark.py --suites libero_object,libero_spatial \
-        --episodes-per-task 5
+        --episodes-per-task 5 [--jobs 2]
+
+``--jobs``: suites run side by side in that many processes (one core each).
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 import time
 from pathlib import Path
@@ -56,8 +59,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suites", default="libero_object,libero_spatial")
     parser.add_argument("--episodes-per-task", type=int, default=5)
+    parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args()
-    results = {s: expert_success(s, args.episodes_per_task) for s in args.suites.split(",")}
+    suites = args.suites.split(",")
+    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        runs = pool.starmap(expert_success, [(s, args.episodes_per_task) for s in suites])
+    results = dict(zip(suites, runs, strict=True))
     record("libero", {"expert_success": {s: r["success"] for s, r in results.items()},
                       "episodes": {s: args.episodes_per_task * len(r["tasks"])
                                    for s, r in results.items()}},

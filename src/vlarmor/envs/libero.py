@@ -536,7 +536,7 @@ class LiberoExpert:
     (into a container) or 6 cm (onto something), open.
     Bowls are taken by the rim, 4 cm off their centre along the fingers' closing axis, on the
     side where the hand clears the scene best (``clearest_rim_grasp``), the hand turned about
-    the vertical to close along that radius; the hand holds that orientation throughout.
+    the vertical to close along that radius before it descends.
     Everything else is taken from the top: the fingertips go no lower than ``TOP_DEPTH`` below
     the object's top (a tall bottle would otherwise meet the palm and be knocked aside), at
     the point along the object's length (the axis across the fingers) where the hand, 21 cm
@@ -563,7 +563,7 @@ class LiberoExpert:
         self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
         self.grasp = [np.zeros(3)] * n  # the grasp point relative to the object's position
         self.top = [0.0] * n  # the object's top relative to its position
-        self.orientation = [np.eye(3)] * n  # the hand's orientation to hold, world frame
+        self.orientation = [np.eye(3)] * n  # the hand's orientation for the grasp, world frame
 
     def reset(self, env_ids: list[int]) -> None:
         for e in env_ids:
@@ -630,7 +630,10 @@ class LiberoExpert:
             self.orientation[e] @ quat_to_matrix(obs["robot0_eef_quat"]).T)
         action = np.zeros(7)
         action[:3] = np.clip(err * self.GAIN, -1.0, 1.0)
-        action[3:6] = np.clip(turn * self.ROT_GAIN, -1.0, 1.0)
+        if phase in ("approach", "descend"):
+            # turned for the grasp; once it holds the object the controller keeps the hand
+            # as it is (holding the orientation then pulls the loaded arm off its path)
+            action[3:6] = np.clip(turn * self.ROT_GAIN, -1.0, 1.0)
         if phase == "descend":
             action[2] = max(action[2], -self.DESCENT)
         action[6] = grip
