@@ -563,7 +563,8 @@ class LiberoExpert:
         self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
         self.grasp = [np.zeros(3)] * n  # the grasp point relative to the object's position
         self.top = [0.0] * n  # the object's top relative to its position
-        self.orientation = [np.eye(3)] * n  # the hand's orientation for the grasp, world frame
+        # the hand's orientation for the grasp (world frame), None where it needs no turn
+        self.orientation: list[np.ndarray | None] = [None] * n
 
     def reset(self, env_ids: list[int]) -> None:
         for e in env_ids:
@@ -588,8 +589,10 @@ class LiberoExpert:
                 others = [b for name, b in boxes.items() if name not in (obj, target)]
                 x = clearest_grasp_x(pos, lo, hi, pos[2] + z, others)
                 self.grasp[e] = np.array([x - pos[0], 0.0, z])
+            # a grasp that needs no turn gets no orientation command: holding even the hand's
+            # own orientation bent the arm's path and failed placements (spatial tasks 7-9)
             hand = quat_to_matrix(self.env.raw[e]["robot0_eef_quat"])
-            self.orientation[e] = yaw_matrix(yaw) @ hand
+            self.orientation[e] = yaw_matrix(yaw) @ hand if yaw else None
 
     def _target(self, obs: dict, name: str) -> np.ndarray:
         body = name.removesuffix("_contain_region")
@@ -624,15 +627,15 @@ class LiberoExpert:
                     "carry": np.array([g[0], g[1], lift_z]),
                     "lower": np.array([g[0], g[1], g[2] + self.drop[e]])}[phase]
         err = goal - eef
-        # the controller's orientation command is a rotation applied to the hand's current
-        # orientation in the world frame
-        turn = matrix_to_axis_angle(
-            self.orientation[e] @ quat_to_matrix(obs["robot0_eef_quat"]).T)
         action = np.zeros(7)
         action[:3] = np.clip(err * self.GAIN, -1.0, 1.0)
-        if phase in ("approach", "descend"):
-            # turned for the grasp; once it holds the object the controller keeps the hand
-            # as it is (holding the orientation then pulls the loaded arm off its path)
+        turn = np.zeros(3)
+        if self.orientation[e] is not None and phase in ("approach", "descend"):
+            # the controller's orientation command is a rotation applied to the hand's current
+            # orientation in the world frame; once the hand holds the object the controller
+            # keeps it as it is (holding the orientation then pulls the loaded arm off its path)
+            turn = matrix_to_axis_angle(
+                self.orientation[e] @ quat_to_matrix(obs["robot0_eef_quat"]).T)
             action[3:6] = np.clip(turn * self.ROT_GAIN, -1.0, 1.0)
         if phase == "descend":
             action[2] = max(action[2], -self.DESCENT)
