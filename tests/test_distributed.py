@@ -72,18 +72,3 @@ def test_a_cluster_too_small_for_the_workers_is_refused(monkeypatch):
     assert distributed.connect("ray://head:10001", 1) is not None
     with pytest.raises(VlarmorError, match="2 CPUs; 2 simulator workers"):
         distributed.connect("ray://head:10001", 2)
-
-
-def test_a_simulator_worker_renders_with_one_thread(monkeypatch):
-    import os
-
-    from vlarmor.evaluate.distributed import SimWorker
-
-    monkeypatch.setenv("LP_NUM_THREADS", "4")
-    monkeypatch.delenv("LP_NUM_THREADS")
-    seen = []
-    SimWorker(lambda n: seen.append(os.environ.get("LP_NUM_THREADS")), 2)
-    assert seen == ["1"]  # set before the worker's environments make their GL context
-    monkeypatch.setenv("LP_NUM_THREADS", "3")
-    SimWorker(lambda n: seen.append(os.environ.get("LP_NUM_THREADS")), 2)
-    assert seen[-1] == "3"  # the user's choice stands

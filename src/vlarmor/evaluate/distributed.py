@@ -51,9 +51,6 @@ class SimWorker:
     """One Ray actor: a vectorised environment of some of the evaluation's slots."""
 
     def __init__(self, make_env: Callable[[int], object], num_envs: int) -> None:
-        # the worker has one CPU; Mesa's software renderer (LIBERO's EGL on a machine without
-        # a GPU) would start a thread per core in every worker, all contending for the cores
-        os.environ.setdefault("LP_NUM_THREADS", "1")
         self.env = make_env(num_envs)
 
     def reset_envs(self, env_ids, task_ids, init_state_ids, seeds):
