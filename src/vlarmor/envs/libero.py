@@ -494,7 +494,7 @@ def clearest_rim_grasp(centre: np.ndarray, radius: float, obstacles: OrientedBox
     hand = hand_points()
     best = None
     for deg in range(0, 360, 15):
-        yaw = (deg - 90 + 90) % 180 - 90  # the hand is symmetric under a half turn
+        yaw = deg % 180 - 90  # closes along the radius; symmetric under a half turn
         phi = np.radians(deg)
         grasp = np.asarray(centre, np.float64) + radius * np.array([np.cos(phi), np.sin(phi), 0])
         pts = grasp + hand @ yaw_matrix(np.radians(yaw)).T
@@ -591,8 +591,8 @@ class LiberoExpert:
                 self.grasp[e] = np.array([x - pos[0], 0.0, z])
             # a grasp that needs no turn gets no orientation command: holding even the hand's
             # own orientation bent the arm's path and failed placements (spatial tasks 7-9)
-            hand = quat_to_matrix(self.env.raw[e]["robot0_eef_quat"])
-            self.orientation[e] = yaw_matrix(yaw) @ hand if yaw else None
+            self.orientation[e] = (yaw_matrix(yaw) @ quat_to_matrix(
+                self.env.raw[e]["robot0_eef_quat"]) if yaw else None)
 
     def _target(self, obs: dict, name: str) -> np.ndarray:
         body = name.removesuffix("_contain_region")
