@@ -154,6 +154,23 @@ def test_an_initial_state_restores_the_same_episode_and_steps():
         env.close()
 
 
+def test_a_trial_starts_the_same_whatever_its_slot_ran_before():
+    # libero_spatial task 4: the bowl in the cabinet's drawer. The cabinet is a fixture, placed
+    # by the random stream at each reset, not by the initial state
+    env = libero.LiberoVecEnv("libero_spatial", 1, max_steps=5, render=False)
+    try:
+        env.reset_envs([0], [4], [3], [3])
+        first = env.sim_state(0), env.obstacles(0, "akita_black_bowl_1").centre
+        for trial in (2, 0):  # other episodes in the same slot, each stepped a little
+            env.reset_envs([0], [4], [trial], [trial])
+            env.step(np.array([[0.5, 0.5, -0.5, 0, 0, 0, 1.0]]))
+        env.reset_envs([0], [4], [3], [3])
+        np.testing.assert_array_equal(first[1], env.obstacles(0, "akita_black_bowl_1").centre)
+        np.testing.assert_array_equal(first[0], env.sim_state(0))
+    finally:
+        env.close()
+
+
 def test_without_rendering_the_simulation_steps_the_same():
     action = np.array([[0.5, -0.3, 0.2, 0, 0, 0.1, -1.0]])
     states = []

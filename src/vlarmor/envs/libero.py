@@ -71,8 +71,14 @@ class OrientedBoxes:
 
     def count_inside(self, points: np.ndarray) -> int:
         """How many of ``points`` [P, 3] lie inside at least one box."""
-        local = np.einsum("gpi,gij->gpj", points[None] - self.centre[:, None], self.rot)
-        return int((np.abs(local) <= self.half[:, None]).all(-1).any(0).sum())
+        if len(points) == 0:
+            return 0
+        # only the boxes whose bounding spheres reach the points' bounding box can hold any
+        lo, hi = points.min(0), points.max(0)
+        gap = np.maximum(0.0, np.maximum(lo - self.centre, self.centre - hi))
+        near = np.linalg.norm(gap, axis=1) <= np.linalg.norm(self.half, axis=1)
+        local = (points[None] - self.centre[near, None]) @ self.rot[near]
+        return int((np.abs(local) <= self.half[near, None]).all(-1).any(0).sum())
 
 
 def _body(m, name: str) -> int:
@@ -299,6 +305,11 @@ class LiberoVecEnv:
         the initial state, then the protocol's wait steps."""
         for e, t, k, seed in zip(env_ids, task_ids, init_state_ids, seeds, strict=True):
             env = self._env(e, t)
+            # LIBERO appends the drawers' and stoves' state samplers again on every hard reset
+            # and draws from each, so the fixtures (a cabinet, a stove: placed by the same
+            # random stream, not by the initial state) moved with the number of resets the
+            # slot had seen; the reset builds them anew from an empty list
+            env.env.object_property_initializers = []
             env.seed(int(seed) % 2**32)
             env.reset()
             if self._planes[e] is not None:  # a reset rebuilds the model: lay the patch again
@@ -483,24 +494,32 @@ def matrix_to_axis_angle(r: np.ndarray) -> np.ndarray:
 
 
 def clearest_rim_grasp(centre: np.ndarray, radius: float, obstacles: OrientedBoxes,
-                       floor: float) -> tuple[np.ndarray, float]:
+                       floor: float, highest: float = 0.0) -> tuple[np.ndarray, float]:
     """Where on a bowl's rim to take it, as the offset from its centre ``centre``, and the
     hand's yaw for it (radians; 0 is the hand as it starts, fingers closing along y). The
     fingers close along the radius through the grasp point, ``radius`` from the centre; of the
-    rim points every 15 degrees, the one where the fewest points of the hand
-    (``hand_points``) fall inside the ``obstacles``, counting only points above ``floor``
-    (what the bowl stands on is not in the way); among ties the smallest turn of the hand,
-    then the +y side. A bowl in a drawer is taken across the drawer's longer inside."""
+    rim points every 15 degrees, the one where the hand (``hand_points``) is clear of the
+    ``obstacles`` at the lowest grasp height, from the centre's height up to ``highest``
+    above it every 5 mm (counting only points above ``floor``: what the bowl stands on is not
+    in the way); where it is clear at none, the fewest points inside at the centre's height;
+    among ties the smallest turn of the hand, then the +y side. A bowl in a drawer is taken
+    across the drawer's longer inside, and high enough that the palm passes over its walls."""
     hand = hand_points()
+    heights = np.arange(0.0, highest + 1e-9, 0.005)
     best = None
     for deg in range(0, 360, 15):
         yaw = deg % 180 - 90  # closes along the radius; symmetric under a half turn
         phi = np.radians(deg)
         grasp = np.asarray(centre, np.float64) + radius * np.array([np.cos(phi), np.sin(phi), 0])
         pts = grasp + hand @ yaw_matrix(np.radians(yaw)).T
-        key = (obstacles.count_inside(pts[pts[:, 2] > floor]), abs(yaw), abs(deg - 90))
+        inside = [obstacles.count_inside(pts[pts[:, 2] + h > floor] + [0, 0, h])
+                  for h in heights]
+        clear = next((h for h, n in zip(heights, inside, strict=True) if n == 0), np.inf)
+        key = (clear, inside[0], abs(yaw), abs(deg - 90))
         if best is None or key < best[0]:
-            best = (key, grasp - centre, np.radians(yaw))
+            offset = grasp - centre
+            offset[2] = clear if np.isfinite(clear) else 0.0
+            best = (key, offset, np.radians(yaw))
     return best[1], float(best[2])
 
 
@@ -532,11 +551,14 @@ def clearest_grasp_x(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float,
 class LiberoExpert:
     """A scripted pick-and-place expert from privileged object poses and shapes and the BDDL
     goal (the first ``In`` / ``On`` predicate): above the object, down until the fingers stop,
-    close, lift 25 cm above where the object stood, over the target, down to 15 cm above it
+    close, lift 25 cm above where the object stood or the target, the lower (10 cm above
+    where it stood at least), over the target, down to 15 cm above it
     (into a container) or 6 cm (onto something), open.
-    Bowls are taken by the rim, 4 cm off their centre along the fingers' closing axis, on the
-    side where the hand clears the scene best (``clearest_rim_grasp``), the hand turned about
-    the vertical to close along that radius before it descends.
+    Bowls are taken by the rim, ``RIM`` off their centre along the fingers' closing axis, on
+    the side where the hand clears the scene best and lowest (``clearest_rim_grasp``), the
+    hand turned about the vertical to close along that radius before it descends. At 4.5 cm
+    from the centre of LIBERO's 5.4 cm bowl the closed fingers straddle the lip; at 4 cm the
+    outer one came down on top of the lip and the bowl slipped out (spatial task 8).
     Everything else is taken from the top: the fingertips go no lower than ``TOP_DEPTH`` below
     the object's top (a tall bottle would otherwise meet the palm and be knocked aside), at
     the point along the object's length (the axis across the fingers) where the hand, 21 cm
@@ -545,7 +567,8 @@ class LiberoExpert:
     5 mm). The descent is slower, ``DESCENT`` at most: at full speed the hand drifts sideways
     by a centimetre or more on the way down."""
 
-    RIM = 0.04
+    RIM = 0.045
+    RIM_DEPTH = 0.025  # the fingertips at least this far below a bowl's top (its rim)
     GAIN = 2.0 / 0.05
     TOP_DEPTH = 0.035
     DESCENT = 0.4
@@ -582,8 +605,9 @@ class LiberoExpert:
             self.top[e] = float(hi[2] - pos[2])
             yaw = 0.0
             if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
-                self.grasp[e], yaw = clearest_rim_grasp(pos, self.RIM,
-                                                        self.env.obstacles(e, obj), pos[2] + 0.01)
+                self.grasp[e], yaw = clearest_rim_grasp(
+                    pos, self.RIM, self.env.obstacles(e, obj), pos[2] + 0.01,
+                    self.top[e] - self.RIM_DEPTH - FINGERS[2])
             else:
                 z = max(0.0, self.top[e] - self.TOP_DEPTH)
                 others = [b for name, b in boxes.items() if name not in (obj, target)]
@@ -614,7 +638,9 @@ class LiberoExpert:
         g = np.array(self._target(obs, target), dtype=np.float64)
         g[:2] += self.grasp[e][:2]  # the object lands centred, not the grasp point
         phase, grip = self.phase[e], -1.0
-        lift_z = self.base[e] + 0.25
+        # 25 cm above the lower of the two, 10 cm above the object's start at least: from the
+        # cabinet's top the way down to a plate is long, and task time runs out (spatial task 9)
+        lift_z = max(min(self.base[e], g[2]) + 0.25, self.base[e] + 0.10)
         goal = eef.copy()
         if phase == "approach":
             top = o[2] - self.grasp[e][2] + self.top[e]
@@ -659,7 +685,11 @@ class LiberoExpert:
             h = self.heights[e]
             h.append(float(eef[2]))
             centred = np.abs(err[:2]).max() < 0.005
-            if len(h) > 6 and h[-7] - h[-1] < 0.002 and (centred or len(h) > 25):
+            # a stop well above the object is the arm labouring (it does over the cabinet),
+            # not the fingers meeting it
+            reached = eef[2] < self.base[e] + self.top[e] + 0.02
+            if (len(h) > 6 and h[-7] - h[-1] < 0.002 and (centred or len(h) > 25)
+                    and reached):
                 self.phase[e], self.timer[e] = "close", 0
         else:
             self.heights[e] = []
