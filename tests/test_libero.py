@@ -219,8 +219,9 @@ def test_the_grasp_moves_along_the_object_away_from_a_tall_neighbour():
     assert libero.clearest_grasp_x(pos, lo, hi, 0.03, [low]) == 0.0
 
 
-def _walls(centre: np.ndarray, inner: tuple[float, float], yaw: float) -> libero.OrientedBoxes:
-    """Four 1 cm walls, 10 cm high, around an inside of ``inner`` (along its own x and y)
+def _walls(centre: np.ndarray, inner: tuple[float, float], yaw: float,
+           height: float = 0.10) -> libero.OrientedBoxes:
+    """Four 1 cm walls ``height`` high around an inside of ``inner`` (along its own x and y)
     turned by ``yaw`` about the vertical: a drawer."""
     rot = libero.yaw_matrix(yaw)
     centres, halves = [], []
@@ -228,9 +229,9 @@ def _walls(centre: np.ndarray, inner: tuple[float, float], yaw: float) -> libero
         for side in (-1, 1):
             offset = np.zeros(3)
             offset[axis] = side * (inner[axis] / 2 + 0.005)
-            half = np.full(3, 0.05)
+            half = np.full(3, height / 2)
             half[axis], half[other] = 0.005, inner[other] / 2 + 0.01
-            centres.append(centre + rot @ (offset + [0, 0, 0.05]))
+            centres.append(centre + rot @ (offset + [0, 0, height / 2]))
             halves.append(half)
     return libero.OrientedBoxes(np.array(centres), np.repeat(rot[None], 4, 0), np.array(halves))
 
@@ -266,6 +267,19 @@ def test_a_bowl_is_taken_by_the_rim_where_the_hand_clears_a_turned_drawer():
     # the hand as it starts would put a finger into the short side's wall
     hand = libero.hand_points() + [0, 0.04, 0]
     assert drawer.count_inside(hand[hand[:, 2] > 0.01]) > 0
+
+
+def test_a_bowl_in_a_low_drawer_too_short_for_the_palm_is_taken_where_the_palm_clears_it():
+    # 24 by 14 cm inside, walls 4 cm high: the 21 cm palm, 2.4 cm above the grasp point,
+    # meets the far wall unless the grasp is raised 2 cm (5 mm steps); the open outer finger
+    # fits only along the long side
+    centre = np.zeros(3)
+    drawer = _walls(centre, (0.24, 0.14), np.radians(30), height=0.04)
+    offset, yaw = libero.clearest_rim_grasp(centre, 0.045, drawer, 0.01, highest=0.05)
+    assert offset[2] == pytest.approx(0.02)
+    assert np.degrees(np.arctan2(offset[1], offset[0])) % 180 == pytest.approx(30)
+    low, _ = libero.clearest_rim_grasp(centre, 0.045, drawer, 0.01)  # at the bowl's height
+    assert low[2] == 0
 
 
 def _cfg(**kw):

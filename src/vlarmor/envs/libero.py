@@ -551,8 +551,8 @@ def clearest_grasp_x(pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, z: float,
 class LiberoExpert:
     """A scripted pick-and-place expert from privileged object poses and shapes and the BDDL
     goal (the first ``In`` / ``On`` predicate): above the object, down until the fingers stop,
-    close, lift 25 cm above where the object stood or the target, the lower (10 cm above
-    where it stood at least), over the target, down to 15 cm above it
+    close, lift 25 cm above where the object stood or the target's top, the lower (10 cm
+    above where it stood at least), over the target, down to 15 cm above it
     (into a container) or 6 cm (onto something), open.
     Bowls are taken by the rim, ``RIM`` off their centre along the fingers' closing axis, on
     the side where the hand clears the scene best and lowest (``clearest_rim_grasp``), the
@@ -586,6 +586,7 @@ class LiberoExpert:
         self.drop = [0.15] * n  # release height over the target: into a basket, onto a plate
         self.grasp = [np.zeros(3)] * n  # the grasp point relative to the object's position
         self.top = [0.0] * n  # the object's top relative to its position
+        self.target_rise = [0.0] * n  # the target's top relative to its position
         # the hand's orientation for the grasp (world frame), None where it needs no turn
         self.orientation: list[np.ndarray | None] = [None] * n
 
@@ -603,6 +604,9 @@ class LiberoExpert:
             boxes = self.env.object_boxes(e)
             lo, hi = boxes.get(obj, (pos, pos))
             self.top[e] = float(hi[2] - pos[2])
+            body = target.removesuffix("_contain_region")
+            self.target_rise[e] = (float(boxes[body][1][2] - self.env.raw[e][body + "_pos"][2])
+                                   if body in boxes else 0.0)
             yaw = 0.0
             if "bowl" in obj:  # held by the rim: the fingers go there, and carry it off-centre
                 self.grasp[e], yaw = clearest_rim_grasp(
@@ -638,9 +642,10 @@ class LiberoExpert:
         g = np.array(self._target(obs, target), dtype=np.float64)
         g[:2] += self.grasp[e][:2]  # the object lands centred, not the grasp point
         phase, grip = self.phase[e], -1.0
-        # 25 cm above the lower of the two, 10 cm above the object's start at least: from the
-        # cabinet's top the way down to a plate is long, and task time runs out (spatial task 9)
-        lift_z = max(min(self.base[e], g[2]) + 0.25, self.base[e] + 0.10)
+        # 25 cm above the lower of the object's start and the target's top, 10 cm above the
+        # start at least: from the cabinet's top the way down to a plate is long, and task time
+        # runs out (spatial task 9); a basket's walls rise above its position
+        lift_z = max(min(self.base[e], g[2] + self.target_rise[e]) + 0.25, self.base[e] + 0.10)
         goal = eef.copy()
         if phase == "approach":
             top = o[2] - self.grasp[e][2] + self.top[e]
