@@ -498,7 +498,7 @@ def clearest_rim_grasp(centre: np.ndarray, radius: float, obstacles: OrientedBox
     """Where on a bowl's rim to take it, as the offset from its centre ``centre``, and the
     hand's yaw for it (radians; 0 is the hand as it starts, fingers closing along y). The
     fingers close along the radius through the grasp point, ``radius`` from the centre; of the
-    rim points every 15 degrees, the one where the hand (``hand_points``) is clear of the
+    rim points every 5 degrees, the one where the hand (``hand_points``) is clear of the
     ``obstacles`` at the lowest grasp height, from the centre's height up to ``highest``
     above it every 5 mm (counting only points above ``floor``: what the bowl stands on is not
     in the way); where it is clear at none, the fewest points inside at the centre's height;
@@ -507,7 +507,7 @@ def clearest_rim_grasp(centre: np.ndarray, radius: float, obstacles: OrientedBox
     hand = hand_points()
     heights = np.arange(0.0, highest + 1e-9, 0.005)
     best = None
-    for deg in range(0, 360, 15):
+    for deg in range(0, 360, 5):
         yaw = deg % 180 - 90  # closes along the radius; symmetric under a half turn
         phi = np.radians(deg)
         grasp = np.asarray(centre, np.float64) + radius * np.array([np.cos(phi), np.sin(phi), 0])
@@ -568,7 +568,7 @@ class LiberoExpert:
     by a centimetre or more on the way down."""
 
     RIM = 0.045
-    RIM_DEPTH = 0.025  # the fingertips at least this far below a bowl's top (its rim)
+    RIM_DEPTH = 0.018  # the fingertips at least this far below a bowl's top (its rim)
     GAIN = 2.0 / 0.05
     TOP_DEPTH = 0.035
     DESCENT = 0.4
