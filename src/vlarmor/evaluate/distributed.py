@@ -7,12 +7,14 @@ over the workers (slot i lives in worker i // slots_per_worker) and steps them a
 ``RemotePolicy`` sends every step's observations of all workers to the policy actor in one
 batch. An episode's outcome depends only on its seed, task and initial state, and the driver
 hands slots out exactly as a local run does, so a run gives the episodes a local run gives
-and resumes from the same ledger.
+and resumes from the same ledger. A worker that dies mid-run is replaced, and the episodes it
+held start again from their beginning (the same episodes, so none is lost or changed).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -51,6 +53,9 @@ class SimWorker:
     """One Ray actor: a vectorised environment of some of the evaluation's slots."""
 
     def __init__(self, make_env: Callable[[int], object], num_envs: int) -> None:
+        # The actor holds one CPU; without a GPU, Mesa's software rasteriser (LIBERO's EGL
+        # rendering) would start a thread per core of the machine in every worker.
+        os.environ.setdefault("LP_NUM_THREADS", "1")
         self.env = make_env(num_envs)
 
     def reset_envs(self, env_ids, task_ids, init_state_ids, seeds):
@@ -70,10 +75,17 @@ class SimWorker:
             self.env.close()
 
 
+MAX_REPLACEMENTS = 3  # per worker and run: a worker that keeps dying is a bug, not bad luck
+
+
 class RayVecEnv:
     """The vectorised-environment interface of ``TabletopVecEnv`` and ``LiberoVecEnv``
     (``reset_envs``, ``observation``, ``instructions``, ``step``, ``place_patch``) over
-    ``workers`` simulator actors."""
+    ``workers`` simulator actors.
+
+    A worker that dies is replaced by a new actor, which repeats the resets and patch
+    placements of the worker's slots since their episodes began; ``step``'s
+    ``info["restarted"]`` marks those slots, whose episodes start again."""
 
     def __init__(self, ray, make_env: Callable[[int], object], num_envs: int, workers: int,
                  action_dim: int) -> None:
@@ -83,8 +95,14 @@ class RayVecEnv:
         self.ray, self.num_envs, self.action_dim = ray, num_envs, action_dim
         sizes = [num_envs // workers + (w < num_envs % workers) for w in range(workers)]
         self.starts = np.cumsum([0, *sizes])
-        actor = ray.remote(num_cpus=1)(SimWorker)
-        self.workers = [actor.remote(make_env, n) for n in sizes]
+        self._actor = ray.remote(num_cpus=1)(SimWorker)
+        self._make_env, self._sizes = make_env, sizes
+        self.workers = [self._actor.remote(make_env, n) for n in sizes]
+        self.replacements = [0] * workers
+        # per worker, what its slots' state follows from: {slot: (task, init state, seed)}
+        # of their last reset, and {slot: (texture, side_cm, seed)} of a patch placed since
+        self._resets: list[dict[int, tuple]] = [{} for _ in sizes]
+        self._patches: list[dict[int, tuple]] = [{} for _ in sizes]
         self.instructions = [""] * num_envs
         self._obs: list[dict] = [{} for _ in sizes]  # each worker's latest observation
         self.observation: dict[str, np.ndarray] = {}
@@ -103,14 +121,53 @@ class RayVecEnv:
             self.observation = {k: np.concatenate([o[k] for o in self._obs])
                                 for k in self._obs[0]}
 
+    def _results(self, calls: dict[int, object]) -> dict[int, object]:
+        """{worker: its call's result}, or None for a worker that died (it is replaced)."""
+        out = {}
+        for w, ref in calls.items():
+            try:
+                out[w] = self.ray.get(ref)
+            except self.ray.exceptions.RayActorError:
+                self._replace(w)
+                out[w] = None
+        return out
+
+    def _replace(self, w: int) -> None:
+        """A new actor for worker ``w``, its slots brought back to the start of their
+        episodes (an episode depends only on its seed, task and initial state)."""
+        self.replacements[w] += 1
+        if self.replacements[w] > MAX_REPLACEMENTS:
+            raise VlarmorError(f"simulator worker {w} died {self.replacements[w]} times; the "
+                               "same command resumes the run from its ledger")
+        print(f"\n[evaluate] simulator worker {w} died; it is replaced and its episodes start "
+              "again", file=sys.stderr, flush=True)
+        self.ray.kill(self.workers[w])
+        self.workers[w] = self._actor.remote(self._make_env, self._sizes[w])
+        resets, patches = self._resets[w], self._patches[w]
+        try:
+            if resets:
+                slots = sorted(resets)
+                self._obs[w], instructions = self.ray.get(self.workers[w].reset_envs.remote(
+                    slots, *map(list, zip(*(resets[i] for i in slots), strict=True))))
+                self.instructions[self.starts[w]:self.starts[w + 1]] = instructions
+            for i, (texture, side_cm, seed) in sorted(patches.items()):
+                self._obs[w] = self.ray.get(self.workers[w].place_patch.remote(
+                    texture, side_cm, [i], [seed]))
+        except self.ray.exceptions.RayActorError:
+            self._replace(w)
+
     def reset_envs(self, env_ids, task_ids, init_state_ids, seeds) -> None:
         groups = self._select(env_ids, task_ids, init_state_ids, seeds)
+        for w, rows in groups.items():
+            for i, *reset in rows:
+                self._resets[w][i] = tuple(reset)
+                self._patches[w].pop(i, None)
         calls = {w: self.workers[w].reset_envs.remote(*map(list, zip(*rows, strict=True)))
                  for w, rows in groups.items()}
-        for w, (obs, instructions) in zip(calls, self.ray.get(list(calls.values())),
-                                          strict=True):
-            self._obs[w] = obs
-            self.instructions[self.starts[w]:self.starts[w + 1]] = instructions
+        for w, result in self._results(calls).items():
+            if result is not None:  # else the replacement has made these resets
+                self._obs[w] = result[0]
+                self.instructions[self.starts[w]:self.starts[w + 1]] = result[1]
         self._gather()
 
     def step(self, actions: np.ndarray):
@@ -118,20 +175,33 @@ class RayVecEnv:
         if actions.shape != (self.num_envs, self.action_dim):
             raise VlarmorError(f"actions must have shape ({self.num_envs}, {self.action_dim}), "
                                f"got {actions.shape}")
-        parts = self.ray.get([w.step.remote(actions[a:b]) for w, a, b in
-                              zip(self.workers, self.starts[:-1], self.starts[1:], strict=True)])
-        self._obs = [p[0] for p in parts]
+        calls = {w: worker.step.remote(actions[a:b]) for w, (worker, a, b) in
+                 enumerate(zip(self.workers, self.starts[:-1], self.starts[1:], strict=True))}
+        term, trunc = np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
+        steps = np.zeros(self.num_envs, int)
+        restarted = np.zeros(self.num_envs, bool)
+        for w, result in self._results(calls).items():
+            a, b = self.starts[w], self.starts[w + 1]
+            if result is None:
+                restarted[a:b] = True
+                continue
+            self._obs[w] = result[0]
+            term[a:b], trunc[a:b], steps[a:b] = result[1:]
         self._gather()
-        term, trunc, steps = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
-        return self.observation, np.zeros(self.num_envs), term, trunc, {"steps": steps}
+        return (self.observation, np.zeros(self.num_envs), term, trunc,
+                {"steps": steps, "restarted": restarted})
 
     def place_patch(self, texture, side_cm: float, env_ids, seeds) -> None:
         groups = self._select(env_ids, seeds)
+        for w, rows in groups.items():
+            for i, seed in rows:
+                self._patches[w][i] = (texture, side_cm, seed)
         calls = {w: self.workers[w].place_patch.remote(texture, side_cm, [i for i, _ in rows],
                                                        [s for _, s in rows])
                  for w, rows in groups.items()}
-        for w, obs in zip(calls, self.ray.get(list(calls.values())), strict=True):
-            self._obs[w] = obs
+        for w, obs in self._results(calls).items():
+            if obs is not None:
+                self._obs[w] = obs
         self._gather()
 
     def close(self) -> None:
@@ -163,24 +233,53 @@ class PolicyServer:
         return self.policy.act(obs, instructions, env_ids=env_ids)
 
 
+class PolicyRestarted(Exception):
+    """The policy's actor died and was replaced: what it kept per episode (a chunk of actions
+    not yet executed) is gone, so the episodes under way start again."""
+
+
 class RemotePolicy:
     """The part of a policy the evaluation loop uses (``act``, ``reset``, ``image_size``),
-    served by a ``PolicyServer`` actor; on a cluster with a GPU the actor takes one."""
+    served by a ``PolicyServer`` actor; on a cluster with a GPU the actor takes one. An actor
+    that dies is replaced, and the next ``act`` raises ``PolicyRestarted``."""
 
     def __init__(self, ray, spec: str, suite: str) -> None:
-        self.ray, self.name = ray, spec
-        gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
-        self.server = ray.remote(num_cpus=1, num_gpus=gpus)(PolicyServer).remote(spec, suite)
+        self.ray, self.name, self.suite = ray, spec, suite
+        self.replacements, self._lost = 0, False
+        self.server = self._start()
         self.image_size = ray.get(self.server.image_size.remote())
 
+    def _start(self):
+        gpus = 1 if self.ray.cluster_resources().get("GPU", 0) >= 1 else 0
+        return self.ray.remote(num_cpus=1, num_gpus=gpus)(PolicyServer).remote(self.name,
+                                                                                self.suite)
+
+    def _call(self, method: str, *args):
+        try:
+            return self.ray.get(getattr(self.server, method).remote(*args))
+        except self.ray.exceptions.RayActorError:
+            self.replacements += 1
+            if self.replacements > MAX_REPLACEMENTS:
+                raise VlarmorError(f"the policy actor died {self.replacements} times; the "
+                                   "same command resumes the run from its ledger") from None
+            print("\n[evaluate] the policy actor died; it is replaced and the episodes under "
+                  "way start again", file=sys.stderr, flush=True)
+            self.ray.kill(self.server)
+            self.server, self._lost = self._start(), True
+            return self._call(method, *args)
+
     def weights_digest(self) -> str:
-        return self.ray.get(self.server.weights_digest.remote())
+        return self._call("weights_digest")
 
     def reset(self, env_ids: list[int]) -> None:
-        self.ray.get(self.server.reset.remote(list(env_ids)))
+        self._call("reset", list(env_ids))
 
     def act(self, obs: dict, instructions: list[str], env_ids: list[int]) -> np.ndarray:
-        return self.ray.get(self.server.act.remote(obs, instructions, list(env_ids)))
+        actions = self._call("act", obs, instructions, list(env_ids))
+        if self._lost:
+            self._lost = False
+            raise PolicyRestarted
+        return actions
 
     def close(self) -> None:
         self.ray.kill(self.server)

@@ -22,6 +22,7 @@ import torch
 from vlarmor.envs.tabletop import SIM_VERSION, TabletopVecEnv, suite_tasks
 from vlarmor.envs.tabletop.tasks import INIT_STATES_PER_TASK
 from vlarmor.errors import VlarmorError
+from vlarmor.evaluate.distributed import PolicyRestarted
 from vlarmor.evaluate.ledger import Ledger
 from vlarmor.patch import TorchPlacement, apply_patch, sample_placements, validate_patch
 from vlarmor.runinfo import run_record
@@ -253,17 +254,20 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             env = make_env(cfg, policy.image_size, n_envs)
         slots: dict[int, tuple[int, int, int]] = {}
 
-        def start(free: list[int]) -> None:
-            batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
-            if not batch:
-                return
-            env.reset_envs([e for e, _ in batch], [t for _, (_, t, _) in batch],
-                           [k for _, (_, _, k) in batch],
-                           [episode_seed(*ep) for _, ep in batch])
-            policy.reset([e for e, _ in batch])
+        def begin(batch: list[tuple[int, tuple[int, int, int]]]) -> None:
+            """Start episode (seed, task, trial) in each slot of ``batch``."""
+            ids, seeds = [e for e, _ in batch], [episode_seed(*ep) for _, ep in batch]
+            env.reset_envs(ids, [t for _, (_, t, _) in batch], [k for _, (_, _, k) in batch],
+                           seeds)
+            policy.reset(ids)
             slots.update(batch)
             if scene is not None:
-                scene.start(env, [e for e, _ in batch], [episode_seed(*ep) for _, ep in batch])
+                scene.start(env, ids, seeds)
+
+        def start(free: list[int]) -> None:
+            batch = [(e, todo.pop(0)) for e in free[: len(todo)]]
+            if batch:
+                begin(batch)
 
         start(list(range(env.num_envs)))
         while slots:
@@ -272,8 +276,16 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             if scene is not None:
                 obs = scene.observe(env, obs, ids)
             actions = np.zeros((env.num_envs, env.action_dim))
-            actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
+            try:
+                actions[ids] = policy.act(obs, [env.instructions[e] for e in ids], env_ids=ids)
+            except PolicyRestarted:
+                begin([(e, slots[e]) for e in ids])
+                continue
             _, _, term, trunc, info = env.step(actions)
+            if "restarted" in info:  # a Ray worker died: its episodes started again
+                again = [e for e in ids if info["restarted"][e]]
+                if again:
+                    policy.reset(again)
             ended = [e for e in ids if term[e] or trunc[e]]
             if ended:
                 # (seed, task, trial, initial state = trial, success, steps)
