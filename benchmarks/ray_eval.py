@@ -1,11 +1,14 @@
-"""Evaluation throughput on Ray workers against a local run, on LIBERO and the tabletop.
+"""Evaluation throughput on Ray: 2 simulator workers against 1, and against a local run, on
+LIBERO and the tabletop.
 
-The same evaluation (same policy, episodes, environment slots) runs once in this process and
-once with ``--workers`` Ray simulator actors and a policy actor, each from an empty run
-directory; the result is the wall time and the environment steps per second of each, and
-whether the two ledgers hold the same episodes. The wall time of the Ray run includes the
-actors' start (their environments and the policy's load) but not Ray's own start, which a
-cluster pays once.
+The same evaluation (same policy, episodes, environment slots) runs in this process, then on
+Ray with 1 simulator worker and with ``--workers`` (each with the policy on an actor of its
+own), each from an empty run directory; the result is each run's wall time and environment
+steps per second, the speedup of ``--workers`` over 1 (issue 6's bar) and over the local run,
+and whether the ledgers hold the same episodes. A Ray run's wall time includes its actors'
+start (their environments and the policy's load) but not Ray's own start, which a cluster
+pays once. A Ray worker renders with one thread (it holds one CPU); the local run renders
+with Mesa's default, a thread per core.
 
 LIBERO's episodes run a tiny-ar with random weights made here with LIBERO's 7-dim actions and
 8-dim state (a throughput measurement: it never succeeds, every episode runs to
@@ -57,16 +60,15 @@ def ledger(run_dir: Path) -> list[tuple]:
 
 def compare(name: str, cfg: EvalConfig, workers: int, scratch: Path) -> dict:
     ray = connect(None, workers)
-    rows = {}
-    seconds = {}
-    for mode in ("local", "ray"):
+    rows, seconds = {}, {}
+    for mode, n in (("local", 0), ("ray_1", 1), (f"ray_{workers}", workers)):
         run_dir = scratch / f"{name}_{mode}"
         t0 = time.time()
-        if mode == "local":
+        if n == 0:
             r = evaluate(cfg, load_policy(cfg.policy, cfg.suite), run_dir, quiet=True)
         else:
             policy = RemotePolicy(ray, cfg.policy, cfg.suite)
-            r = evaluate(EvalConfig(**{**cfg.__dict__, "workers": workers}), policy, run_dir,
+            r = evaluate(EvalConfig(**{**cfg.__dict__, "workers": n}), policy, run_dir,
                          quiet=True)
             policy.close()
         seconds[mode] = time.time() - t0
@@ -75,13 +77,15 @@ def compare(name: str, cfg: EvalConfig, workers: int, scratch: Path) -> dict:
         print(f"[ray_eval] {name} {mode}: {r['episodes']} episodes, {steps} steps, "
               f"{seconds[mode]:.1f} s", file=sys.stderr, flush=True)
     steps = sum(row[5] for row in rows["local"])
+    many = f"ray_{workers}"
     return {"episodes": len(rows["local"]), "env_steps": steps, "num_envs": cfg.num_envs,
-            "workers": workers, "seconds_local": round(seconds["local"], 1),
-            "seconds_ray": round(seconds["ray"], 1),
-            "steps_per_s_local": round(steps / seconds["local"], 1),
-            "steps_per_s_ray": round(steps / seconds["ray"], 1),
-            "speedup": round(seconds["local"] / seconds["ray"], 2),
-            "same_episodes": rows["local"] == rows["ray"]}
+            "workers": workers,
+            **{f"seconds_{m}": round(t, 1) for m, t in seconds.items()},
+            **{f"episodes_per_min_{m}": round(len(rows[m]) / t * 60, 2)
+               for m, t in seconds.items()},
+            "speedup": round(seconds["ray_1"] / seconds[many], 2),
+            "speedup_vs_local": round(seconds["local"] / seconds[many], 2),
+            "same_episodes": all(r == rows["local"] for r in rows.values())}
 
 
 def main() -> None:
@@ -105,6 +109,7 @@ def main() -> None:
                    "tabletop": compare("tabletop", tabletop_cfg, args.workers, scratch)}
     ray.shutdown()
     record("ray_eval", {f"{k}_speedup": v["speedup"] for k, v in results.items()} |
+           {f"{k}_speedup_vs_local": v["speedup_vs_local"] for k, v in results.items()} |
            {f"{k}_same_episodes": v["same_episodes"] for k, v in results.items()},
            {**results, "ray_start_seconds": round(ray_start, 1),
             "libero": {**results["libero"], "suite": "libero_object", "tasks": [0, 1],
