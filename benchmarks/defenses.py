@@ -21,7 +21,10 @@ Everything lives in ``runs/benchmarks/defenses/`` and resumes.
 
     python benchmarks/defenses.py [--suites object] [--episodes-per-task 50] [--seeds 0,1,2]
                                   [--defenses original,af,sarf] [--conditions clean,agsd]
-                                  [--ablation-conditions clean,agsd]
+                                  [--ablation-conditions clean,agsd] [--record NAME]
+
+``--record`` names the result file (default ``defenses``): a run of part of the table at the
+full protocol writes beside ``defenses.json`` and leaves it whole.
 """
 
 from __future__ import annotations
@@ -100,6 +103,7 @@ def main() -> None:
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
     parser.add_argument("--ablation-conditions", default="clean,agsd",
                         help="the conditions the SARF ablations (Table IV) are evaluated under")
+    parser.add_argument("--record", default="defenses", help="the result file's name")
     args = parser.parse_args()
     suites = args.suites.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -167,7 +171,7 @@ def main() -> None:
         metrics["sarf_step_vs_af"] = round(np.mean(step_s["sarf"]) / np.mean(step_s["af"]), 3)
     if ratio:
         metrics["attn_mass_ratio_sarf"] = ratio
-    record("defenses", metrics, {
+    record(args.record, metrics, {
         "per_task_fr": per_task,
         "attn_on_patch_tokens_per_step_sarf": mass,
         "attn_mass_ratio_original": ratio_original,
