@@ -108,7 +108,10 @@ def main() -> None:
         results = {"libero": compare("libero", libero_cfg, args.workers, scratch),
                    "tabletop": compare("tabletop", tabletop_cfg, args.workers, scratch)}
     ray.shutdown()
-    record("ray_eval", {f"{k}_speedup": v["speedup"] for k, v in results.items()} |
+    # shared/BENCHMARKS.md's name for issue 6's bar (it lists it under libero.json; the
+    # expert's benchmark and this one are separate scripts, so it is recorded here)
+    record("ray_eval", {f"ray_speedup_{args.workers}_workers": results["libero"]["speedup"]} |
+           {f"{k}_speedup": v["speedup"] for k, v in results.items()} |
            {f"{k}_speedup_vs_local": v["speedup_vs_local"] for k, v in results.items()} |
            {f"{k}_same_episodes": v["same_episodes"] for k, v in results.items()},
            {**results, "ray_start_seconds": round(ray_start, 1),
