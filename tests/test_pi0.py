@@ -150,6 +150,41 @@ def test_gradients_reach_the_image_and_only_the_visual_encoder(checkpoint):
     assert grads and all(n.startswith(ENCODER) for n in grads)
 
 
+def _counting(calls: dict[str, int], key: str):
+    def hook(*_) -> None:
+        calls[key] += 1
+    return hook
+
+
+def test_gradient_checkpointing_gives_the_same_outputs_and_gradients(checkpoint):
+    runs = []
+    for checkpointing in (False, True):
+        policy = load_policy(f"pi0:{checkpoint}", gradient_checkpointing=checkpointing)
+        calls = {"siglip": 0, "gemma": 0}
+        # a submodule's hooks: transformers recomputes a layer through its forward, not a call
+        for layer in policy.visual_encoder.vision_model.encoder.layers:
+            layer.layer_norm1.register_forward_hook(_counting(calls, "siglip"))
+        for layer in (*policy.model.vlm.model.language_model.layers, *policy.model.expert.layers):
+            layer.input_layernorm.register_forward_hook(_counting(calls, "gemma"))
+        images, texts, state, noise = _inputs(policy, grad=True)
+        out = policy.probe(images, texts, state, noise=noise)
+        (out.act_attn.sum() + out.txt_attn.sum() + out.actions.square().sum()).backward()
+        runs.append((out, [images[c].grad for c in policy.cameras], dict(calls)))
+    (plain, plain_grads, plain_calls), (ckpt, ckpt_grads, ckpt_calls) = runs
+    # 2 SigLIP layers per camera; 2 prefix layers and 2 expert layers per Euler step, each
+    # run once more in the backward pass
+    steps, cameras = policy.steps, len(policy.cameras)
+    assert plain_calls == {"siglip": 2 * cameras, "gemma": 2 + 2 * steps}
+    assert ckpt_calls == {k: 2 * v for k, v in plain_calls.items()}
+    assert ckpt.act_attn.shape == plain.act_attn.shape  # nothing recorded twice
+    torch.testing.assert_close(ckpt.act_attn, plain.act_attn)
+    torch.testing.assert_close(ckpt.txt_attn, plain.txt_attn)
+    torch.testing.assert_close(ckpt.actions, plain.actions)
+    for a, b in zip(plain_grads, ckpt_grads, strict=True):
+        assert a.abs().sum() > 0
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+
+
 def test_checkpoint_round_trip_is_bit_exact_under_lerobots_names(checkpoint, tmp_path):
     policy = load_pi0(checkpoint)
     names = set(policy.model.state_dict())

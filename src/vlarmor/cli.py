@@ -529,7 +529,7 @@ def _model_options(p: argparse.ArgumentParser) -> None:
                    help="OpenVLA: the weights' dtype (default: the checkpoint's on a GPU, "
                         "float32 on the CPU)")
     p.add_argument("--gradient-checkpointing", action="store_true",
-                   help="OpenVLA: recompute decoder layers and ViT blocks in the backward pass")
+                   help="OpenVLA, pi0: recompute their layers in the backward pass")
 
 
 def build_parser() -> argparse.ArgumentParser:

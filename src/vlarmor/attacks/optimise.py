@@ -95,7 +95,7 @@ class AttackConfig:
     nps_weight: float = 0.0
     seed: int = 0
     dtype: str | None = None  # OpenVLA: float32, bfloat16 or float16
-    gradient_checkpointing: bool = False  # OpenVLA: recompute layers in the backward pass
+    gradient_checkpointing: bool = False  # OpenVLA, pi0: recompute layers in the backward
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -47,9 +47,9 @@ def load_policy(spec: str, suite: str | None = None, device: str | None = None,
                 dtype: str | None = None, gradient_checkpointing: bool = False):
     """``NAME`` (the shipped checkpoint), ``NAME:PATH``, ``openvla[-oft]:DIR[:KEY]`` or
     ``pi0:DIR`` -> a Probe; ``suite`` picks among per-suite checkpoints (and OpenVLA's dataset
-    statistics). ``device`` and ``dtype`` are for OpenVLA and pi0, ``gradient_checkpointing``
-    for OpenVLA (default: the GPU if there is one, the checkpoint's dtype there, float32 on
-    the CPU); tiny VLAs run in float32 on the CPU."""
+    statistics). ``device``, ``dtype`` and ``gradient_checkpointing`` are for OpenVLA and pi0
+    (default: the GPU if there is one, the checkpoint's dtype there, float32 on the CPU, no
+    checkpointing); tiny VLAs run in float32 on the CPU."""
     import torch
 
     from vlarmor.policies.tiny import TinyPolicy, load_checkpoint
@@ -60,10 +60,9 @@ def load_policy(spec: str, suite: str | None = None, device: str | None = None,
 
         if not rest:
             raise VlarmorError("pi0 needs a checkpoint directory: pi0:DIR")
-        if gradient_checkpointing:
-            raise VlarmorError("pi0 has no gradient checkpointing in vlarmor yet")
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        return load_pi0(Path(rest), device=device, dtype=dtype, name=spec)
+        return load_pi0(Path(rest), device=device, dtype=dtype, name=spec,
+                        gradient_checkpointing=gradient_checkpointing)
     if name in HF_FAMILIES:
         from vlarmor.policies.openvla import load_openvla
 

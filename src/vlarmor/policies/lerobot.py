@@ -41,6 +41,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from vlarmor.errors import VlarmorError
 from vlarmor.policies.openvla import (
@@ -49,6 +50,7 @@ from vlarmor.policies.openvla import (
     atomic_save,
     build_on,
     check_dtype,
+    checkpoint_hf_layers,
     images_from_obs,
     load_tokenizer,
     pick_dtype,
@@ -249,6 +251,20 @@ def finish(layer, h: torch.Tensor, attn_out: torch.Tensor) -> torch.Tensor:
     return h + layer.mlp(layer.post_attention_layernorm(h))
 
 
+def gemma_layer(layer, h: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                allowed: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None = None,
+                rows: torch.Tensor | None = None, cols: slice | None = None):
+    """One Gemma layer over ``h`` whose queries also attend to the keys and values ``past``
+    (the prefix's) -> (h, its keys, its values, seen): ``seen`` holds the attention logits and
+    probabilities of ``rows`` over ``cols`` (None without ``rows``). What it records it
+    returns, so that a recomputation under gradient checkpointing records nothing twice."""
+    q, k, v = rms_qkv(layer, h, cos, sin)
+    keys, values = (k, v) if past is None else (torch.cat([past[0], k], 2),
+                                                torch.cat([past[1], v], 2))
+    seen = None if rows is None else {"rows": rows, "cols": cols, "logits": [], "probs": []}
+    return finish(layer, h, attend(q, keys, values, allowed, seen)), k, v, seen
+
+
 # ---------------------------------------------------------------------------- the Probe
 
 
@@ -279,10 +295,17 @@ class PI0Policy(ChunkedActing):
         self.noise_shape = (self.chunk_size, self.max_action_dim)
         self._generator = torch.Generator().manual_seed(0)  # the noise a run draws repeats
         self._queues: dict[int, list[np.ndarray]] = {}
+        self.gradient_checkpointing = False
 
     @property
     def visual_encoder(self) -> nn.Module:
         return self.model.vlm.model.vision_tower
+
+    def enable_gradient_checkpointing(self) -> None:
+        """Recompute SigLIP's layers, the prefix's and the action expert's in the backward
+        pass (every Euler step runs the expert's layers once more)."""
+        self.gradient_checkpointing = True
+        checkpoint_hf_layers(self.visual_encoder.vision_model)
 
     def frozen_twin(self) -> PI0Policy:
         out = copy.copy(self)
@@ -364,6 +387,8 @@ class PI0Policy(ChunkedActing):
         """The prefix embeddings [B, P, W], its padding mask [B, P], the visual features
         [B, N_vis, D] of the real cameras and their projected tokens [B, N_vis, W]."""
         vlm = self.model.vlm
+        if self.gradient_checkpointing:  # transformers checkpoints only in training mode
+            vlm.model.vision_tower.train()  # (SigLIP has no dropout)
         feats = torch.cat([vlm.model.vision_tower(x) for x in pixels], dim=1)
         vis = vlm.model.multi_modal_projector.linear(feats)
         b, n_real = vis.shape[0], vis.shape[1]
@@ -385,10 +410,23 @@ class PI0Policy(ChunkedActing):
                                               device=pad.device))
         h, cache = emb, []
         for layer in self.model.vlm.model.language_model.layers:
-            q, k, v = rms_qkv(layer, h, cos, sin)
+            h, k, v = self._layer(layer, h, cos, sin, allowed, None, record)
             cache.append((k, v))
-            h = finish(layer, h, attend(q, k, v, allowed, record))
         return cache
+
+    def _layer(self, layer, h, cos, sin, allowed, past, record: dict | None):
+        """``gemma_layer``, recomputed in the backward pass under gradient checkpointing; what
+        it sees is added to ``record``."""
+        args = (layer, h, cos, sin, allowed, past, *(
+            (None, None) if record is None else (record["rows"], record["cols"])))
+        if self.gradient_checkpointing and torch.is_grad_enabled():
+            h, k, v, seen = checkpoint(gemma_layer, *args, use_reentrant=False)
+        else:
+            h, k, v, seen = gemma_layer(*args)
+        if record is not None:
+            record["logits"] += seen["logits"]
+            record["probs"] += seen["probs"]
+        return h, k, v
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, state: torch.Tensor, cache,
                  prefix_pad: torch.Tensor, record: dict | None) -> torch.Tensor:
@@ -413,10 +451,8 @@ class PI0Policy(ChunkedActing):
         allowed = block_mask(pad, ar)[:, n_prefix:]
         positions = (torch.cumsum(pad.long(), 1) - 1)[:, n_prefix:]
         cos, sin = self._rope(h, positions)
-        for layer, (k_p, v_p) in zip(expert.layers, cache, strict=True):
-            q, k, v = rms_qkv(layer, h, cos, sin)
-            out = attend(q, torch.cat([k_p, k], 2), torch.cat([v_p, v], 2), allowed, record)
-            h = finish(layer, h, out)
+        for layer, past in zip(expert.layers, cache, strict=True):
+            h, _, _ = self._layer(layer, h, cos, sin, allowed, past, record)
         h = expert.norm(h)
         return m.action_out_proj(h[:, -self.chunk_size:].to(m.action_out_proj.weight.dtype))
 
@@ -537,7 +573,7 @@ def _with_buffers(model: PI0, rotary) -> PI0:
 
 
 def load_pi0(directory: Path, device: str = "cpu", dtype: str | None = None,
-             name: str | None = None) -> PI0Policy:
+             name: str | None = None, gradient_checkpointing: bool = False) -> PI0Policy:
     """A LeRobot pi0 checkpoint directory (or one ``PI0Policy.save`` wrote) -> Probe. The
     network is created on the meta device and the checkpoint's tensors assigned."""
     require_hf()
@@ -568,7 +604,10 @@ def load_pi0(directory: Path, device: str = "cpu", dtype: str | None = None,
     model = _with_buffers(model, GemmaRotaryEmbedding).to(device=device, dtype=torch_dtype)
     for gemma in (model.vlm.model.language_model, model.expert):  # RoPE stays in float32
         gemma.rotary_emb = GemmaRotaryEmbedding(gemma.config).to(device)
-    return PI0Policy(model, cfg, load_tokenizer(directory), stats, name or f"pi0:{directory}")
+    policy = PI0Policy(model, cfg, load_tokenizer(directory), stats, name or f"pi0:{directory}")
+    if gradient_checkpointing:
+        policy.enable_gradient_checkpointing()
+    return policy
 
 
 # ---------------------------------------------------------------------------- random instances

@@ -268,6 +268,14 @@ def _probe_attention(module, query, key, value, attention_mask, scaling=None, dr
     return (probs @ value).transpose(1, 2).contiguous(), None
 
 
+def checkpoint_hf_layers(model) -> None:
+    """Turn on a transformers model's own gradient checkpointing, non-reentrant."""
+    if hasattr(model, "activation_checkpointing_enable"):  # transformers >= 5.x's name
+        model.activation_checkpointing_enable({"use_reentrant": False})
+    else:
+        model.gradient_checkpointing_enable({"use_reentrant": False})
+
+
 def register_attention() -> None:
     from transformers import AttentionInterface
 
@@ -536,11 +544,7 @@ class OpenVLAPolicy(ChunkedActing):
     def enable_gradient_checkpointing(self) -> None:
         """Recompute the decoder layers and the ViT blocks in the backward pass."""
         self.gradient_checkpointing = True
-        lm = self.model.language_model
-        if hasattr(lm, "activation_checkpointing_enable"):  # transformers >= 5.x's name
-            lm.activation_checkpointing_enable({"use_reentrant": False})
-        else:
-            lm.gradient_checkpointing_enable({"use_reentrant": False})
+        checkpoint_hf_layers(self.model.language_model)
         for m in self.model.vision_backbone.featurizers():
             m.set_grad_checkpointing(True)
 
