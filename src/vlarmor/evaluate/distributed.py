@@ -96,7 +96,7 @@ class RayVecEnv:
         sizes = [num_envs // workers + (w < num_envs % workers) for w in range(workers)]
         self.starts = np.cumsum([0, *sizes])
         self._actor = ray.remote(num_cpus=1)(SimWorker)
-        self._make_env, self._sizes = make_env, sizes
+        self._make_env = make_env
         self.workers = [self._actor.remote(make_env, n) for n in sizes]
         self.replacements = [0] * workers
         # per worker, what its slots' state follows from: {slot: (task, init state, seed)}
@@ -142,7 +142,8 @@ class RayVecEnv:
         print(f"\n[evaluate] simulator worker {w} died; it is replaced and its episodes start "
               "again", file=sys.stderr, flush=True)
         self.ray.kill(self.workers[w])
-        self.workers[w] = self._actor.remote(self._make_env, self._sizes[w])
+        self.workers[w] = self._actor.remote(self._make_env,
+                                             int(self.starts[w + 1] - self.starts[w]))
         resets, patches = self._resets[w], self._patches[w]
         try:
             if resets:
