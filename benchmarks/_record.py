@@ -9,7 +9,20 @@ import platform
 import sys
 from pathlib import Path
 
-from vlarmor.runinfo import git_output, sgemm_gflops
+# A benchmark measures the code beside it. Run from a git worktree with another checkout's
+# venv, the editable install would import that checkout's src instead (and its Ray workers,
+# started from this environment, likewise).
+SRC = Path(__file__).resolve().parents[1] / "src"
+sys.path.insert(0, str(SRC))
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    [str(SRC), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
+
+import vlarmor  # noqa: E402
+from vlarmor.runinfo import git_output, sgemm_gflops  # noqa: E402
+
+if not Path(vlarmor.__file__).resolve().is_relative_to(SRC):
+    sys.exit(f"benchmarks: vlarmor was imported from {vlarmor.__file__} before {SRC} could "
+             "be put first on the path; import _record before vlarmor")
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
