@@ -1,7 +1,5 @@
 """Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
 
-import json
-
 import h5py
 import numpy as np
 import pytest
@@ -141,10 +139,6 @@ def test_fine_tuning_starts_from_a_checkpoint_and_keeps_its_vocabulary(demos, tm
                               batch_size=8, init=str(first)))
     a, b = load_policy(f"tiny-ar:{first}"), load_policy(f"tiny-ar:{tuned}")
     assert a.cfg == b.cfg
-    meta = json.loads((tuned / "config.json").read_text())
-    before = json.loads((first / "config.json").read_text())["training"]
-    assert meta["init"] == {"path": str(first), "training": before}
-    assert meta["training"]["minutes_total"] >= before["minutes_total"]
     assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())
     other = tmp_path / "object.hdf5"
     collect("object", 1, other)

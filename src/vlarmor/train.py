@@ -200,7 +200,7 @@ def train(cfg: TrainConfig) -> Path:
                            "tiny-flow")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
-    start, start_meta = load_checkpoint(Path(cfg.init), kind) if cfg.init else (None, {})
+    start = load_checkpoint(Path(cfg.init), kind)[0] if cfg.init else None
     probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
                                                                    "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
@@ -276,12 +276,6 @@ def train(cfg: TrainConfig) -> Path:
             _save_state(state_path, model, opt, step, gen)
     model.eval()
     minutes = (time.time() - t0) / 60
-    # a fine-tuned checkpoint's training time includes its starting checkpoint's
-    before = start_meta.get("training", {})
-    total = minutes + before.get("minutes_total", before.get("minutes_this_run", 0.0))
     save_checkpoint(model, out, {"training": {**run_info, "minutes_this_run": round(minutes, 2),
-                                              "minutes_total": round(total, 2),
-                                              "steps": cfg.steps},
-                                 **({"init": {"path": cfg.init, "training": before}}
-                                    if cfg.init else {})})
+                                              "steps": cfg.steps}})
     return out
