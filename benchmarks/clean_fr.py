@@ -109,7 +109,9 @@ def main() -> None:
                 minutes = float("nan")
             rows[name, suite] = {
                 "fr": r["fr_mean"], "fr_std": r["fr_std"],
-                "train_minutes": meta["training"]["minutes_this_run"],
+                # a fine-tuned checkpoint's includes the training of the one it started from
+                "train_minutes": meta["training"].get("minutes_total",
+                                                      meta["training"]["minutes_this_run"]),
                 "eval_minutes_per_suite": round(minutes, 3), "tasks": r["tasks"],
                 # the machine's speed when it trained, where its record has it
                 "train_sgemm_gflops": meta["training"].get("sgemm_gflops"),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vlarmor.envs.tabletop import SUITES, TabletopVecEnv, physics, scene, suite_tasks
-from vlarmor.envs.tabletop.expert import ScriptedExpert
+from vlarmor.envs.tabletop.expert import CLOSE, EXPERTS, ScriptedExpert, StateExpert
 from vlarmor.envs.tabletop.tasks import (
     INIT_STATE_DIR,
     generate_init_states,
@@ -49,12 +49,13 @@ def test_spatial_suite_tells_the_bowls_apart_only_by_relation():
     assert tasks[0].objects[0] == tasks[0].objects[1] == "black bowl"
 
 
+@pytest.mark.parametrize("kind", EXPERTS)
 @pytest.mark.parametrize("suite", SUITES)
-def test_expert_solves_every_task(suite):
+def test_expert_solves_every_task(suite, kind):
     env = TabletopVecEnv(suite, num_envs=20)
     env.reset(seed=0, options={"task_ids": [i % 10 for i in range(20)],
                                "init_state_ids": [3 + i // 10 * 20 for i in range(20)]})
-    expert = ScriptedExpert(env, noise=0.1, seed=0)
+    expert = EXPERTS[kind](env, noise=0.1, seed=0, perturb=0.05)
     while env.step(expert.act())[4]["active"].any():
         pass
     assert env._success.all(), np.flatnonzero(~env._success)
@@ -75,6 +76,42 @@ def test_perturbation_bursts_push_off_course_and_the_labels_correct_them():
             break
     assert 0.1 < burst_steps / steps < 0.5
     assert env._success.mean() >= 0.9
+
+
+@pytest.mark.parametrize("suite", ["spatial", "long"])
+def test_the_state_experts_command_depends_on_the_state_alone(suite):
+    env = TabletopVecEnv(suite, num_envs=10)
+    env.reset(seed=3)
+    driver = StateExpert(env, noise=0.1, seed=0, perturb=0.05)
+    while True:
+        actions, labels = driver.act_and_label()
+        # a fresh expert, with no history, labels every state as the one that drove there
+        assert np.array_equal(StateExpert(env).act_and_label()[1][env._active],
+                              labels[env._active])
+        if not env.step(actions)[4]["active"].any():
+            break
+    assert env._success.mean() >= 0.9
+
+
+def test_at_the_grasp_pose_reached_another_way_the_state_expert_closes():
+    # where a policy, not the expert, brought the open fingers down around the object: the
+    # phase machine, still approaching, asks to go back up; the state expert closes
+    env = TabletopVecEnv("object", num_envs=1)
+    env.reset(seed=0)
+    phase, state = ScriptedExpert(env), StateExpert(env)
+    s = env.state()
+    task = env.tasks[0]
+    a = task.goals[0][1]
+    obj = s["obj_pos"][0, a]
+    half = scene.catalogue_arrays()["half"][s["obj_cat"][0, a]]
+    env._grip_pos[0] = obj + np.array([0.002, -0.002, min(0.35 * half[2], 0.015)])
+    env._grip_width[0] = scene.GRIPPER_MAX_WIDTH
+    label = state.act_and_label()[1][0]
+    assert label[3] == 1.0 and np.all(label[:3] == 0) and state.phase[0] == CLOSE
+    assert phase.act_and_label()[1][0][2] > 0.5  # up, towards its waypoint
+    for _ in range(4):
+        env.step(state.act())
+    assert env.state()["held"][0] == a
 
 
 def test_perturbation_rate_is_checked():

@@ -1,5 +1,7 @@
 """Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -90,3 +92,65 @@ def test_relabelled_demonstrations_name_the_scene_they_start_from(tmp_path):
         xy = first[: 4 * len(tasks[task].objects)].reshape(-1, 4)[:, :2]
         shipped = np.array([o[:2] for o in states[source][0]["objects"]])
         assert np.allclose(np.sort(xy, axis=0), np.sort(shipped, axis=0), atol=1e-4)
+
+
+class StandStill:
+    """A policy that never moves and keeps its fingers open."""
+
+    name = "stand-still"
+
+    def __init__(self) -> None:
+        self.resets: list[int] = []
+
+    def act(self, obs, instructions, env_ids=None):
+        return np.tile([0.0, 0.0, 0.0, -1.0], (len(instructions), 1))
+
+    def reset(self, env_ids=None):
+        self.resets += list(env_ids or [])
+
+
+def test_dagger_executes_the_policy_and_labels_with_the_experts_commands(tmp_path):
+    from vlarmor.demos import run_expert
+
+    path, policy = tmp_path / "dagger.hdf5", StandStill()
+    summary = collect("object", 1, path, policy=policy, policy_share=1.0, expert="state")
+    assert summary["expert_success"] == 0.0 and summary["demos_written"] == 10
+    assert sorted(policy.resets) == list(range(10))
+    with h5py.File(path) as f:
+        assert f["data"].attrs["policy"] == "stand-still"
+        assert f["data"].attrs["policy_share"] == 1.0
+        for g in f["data"].values():
+            assert not g.attrs["success"]  # failures are kept: they are what DAgger learns
+            assert np.array_equal(g["actions"][:], np.tile([0, 0, 0, -1.0], (len(g["actions"]),
+                                                                           1)))
+            # the expert still asks to go to the object from where the policy left the gripper
+            assert np.abs(g["expert_actions"][:, :3]).max() > 0.5
+    # half the steps the expert's own (noisy) action
+    half = run_expert("object", 1, noise=0.1, policy=StandStill(), policy_share=0.5,
+                      record=False, expert="state")
+    moved = np.concatenate([np.abs(np.asarray(ep.actions)[:, :3]).max(1) > 0 for ep in half])
+    assert 0.3 < moved.mean() < 0.7
+    with pytest.raises(VlarmorError, match="policy share"):
+        run_expert("object", 1, policy_share=0.5, expert="state")
+    with pytest.raises(VlarmorError, match="DAgger needs --expert state"):
+        run_expert("object", 1, policy=StandStill(), policy_share=0.5)
+    with pytest.raises(VlarmorError, match="unknown expert 'oracle'"):
+        run_expert("object", 1, expert="oracle")
+
+
+def test_fine_tuning_starts_from_a_checkpoint_and_keeps_its_vocabulary(demos, tmp_path):
+    first = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "first"), steps=2,
+                              batch_size=8))
+    tuned = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "tuned"), steps=0,
+                              batch_size=8, init=str(first)))
+    a, b = load_policy(f"tiny-ar:{first}"), load_policy(f"tiny-ar:{tuned}")
+    assert a.cfg == b.cfg
+    meta = json.loads((tuned / "config.json").read_text())
+    before = json.loads((first / "config.json").read_text())["training"]
+    assert meta["init"] == {"path": str(first), "training": before}
+    assert meta["training"]["minutes_total"] >= before["minutes_total"]
+    assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())
+    other = tmp_path / "object.hdf5"
+    collect("object", 1, other)
+    with pytest.raises(VlarmorError, match="does not fit .*words"):
+        train(TrainConfig("tiny-ar", [str(other)], str(tmp_path / "o"), steps=1, init=str(first)))

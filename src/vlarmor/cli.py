@@ -61,12 +61,14 @@ def _load_texture(path: str | None) -> np.ndarray:
 
 def cmd_data(args: argparse.Namespace) -> None:
     from vlarmor.demos import collect
+    from vlarmor.policies import load_policy
 
     if args.env == "libero":
         from vlarmor.libero_demos import collect_libero
 
         tabletop_only = {"--perturb": args.perturb, "--early-close": args.early_close,
-                         "--camera-jitter": args.camera_jitter, "--relabel": args.relabel}
+                         "--camera-jitter": args.camera_jitter, "--relabel": args.relabel,
+                         "--policy": args.policy, "--expert": args.expert != "phase"}
         given = [name for name, value in tabletop_only.items() if value]
         if given or args.image_size != 64:
             raise VlarmorError(f"{', '.join(given) or '--image-size'}: tabletop only (LIBERO's "
@@ -80,13 +82,16 @@ def cmd_data(args: argparse.Namespace) -> None:
         raise VlarmorError(f"unknown benchmark {args.env!r}; known: tabletop, libero")
     if args.tasks or args.max_steps:
         raise VlarmorError("--tasks and --max-steps are for --env libero")
+    if (args.policy is None) != (args.policy_share is None):
+        raise VlarmorError("--policy and --policy-share go together")
     for suite in _suites(args.suite):
         out = Path(args.out)
         if args.suite == "all" or "," in args.suite:
             out = out.with_name(f"{out.stem}_{suite}{out.suffix}")
+        policy = None if args.policy is None else load_policy(args.policy, suite)
         summary = collect(suite, args.episodes_per_task, out, args.noise, args.seed,
                           args.image_size, args.camera_jitter, args.perturb, args.early_close,
-                          args.relabel)
+                          args.relabel, policy, args.policy_share or 0.0, args.expert)
         print(json.dumps(summary))
 
 
@@ -95,7 +100,8 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     data = [d for arg in args.data for d in arg.split(",") if d]
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
-                      batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+                      batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                      init=args.init)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -563,6 +569,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", help="LIBERO: a subset of the suite's task ids, e.g. 0,3")
     p.add_argument("--max-steps", type=int, default=None,
                    help="LIBERO: step limit per episode instead of the protocol's")
+    p.add_argument("--expert", default="phase", choices=("phase", "state"),
+                   help="tabletop: the scripted expert as a phase machine, or with its phase "
+                        "read from the state every step (labels any state; DAgger needs it)")
+    p.add_argument("--policy", help="DAgger: a policy (tiny-ar, NAME:PATH) whose actions are "
+                                    "executed in a share of the steps, labelled by the expert; "
+                                    "failed episodes are kept")
+    p.add_argument("--policy-share", type=float,
+                   help="DAgger: the per-step probability of executing the policy's action")
     p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("train", help="behaviour cloning of a tiny VLA (resumes in --out)")
@@ -574,6 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", help="start from this checkpoint directory (fine-tuning), its "
+                                  "vocabulary and statistics kept")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")

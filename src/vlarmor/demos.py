@@ -1,11 +1,12 @@
 """Demonstrations from the scripted expert, written in LIBERO's robomimic HDF5 layout.
 
     data                      attrs: env_name, suite, env_args (JSON), problem_info (JSON),
-                              total, num_demos, expert_noise, expert_perturb,
-                              expert_early_close, seed, vlarmor_version
-    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction;
-                              init_state_task where the initial state is another task's,
-                              relabelled (``vlarmor data --relabel``)
+                              total, num_demos, expert (phase or state), expert_noise,
+                              expert_perturb, expert_early_close, seed, vlarmor_version; policy and
+                              policy_share where a policy shared the driving (DAgger)
+    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction,
+                              success; init_state_task where the initial state is another
+                              task's, relabelled (``vlarmor data --relabel``)
       actions      [T, 4]     float64 in [-1, 1], as executed (with the expert's noise)
       expert_actions [T, 4]   the expert's commands before the noise (DART labels)
       rewards      [T]        1.0 on the step that reaches the goal
@@ -35,10 +36,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import torch
 
 import vlarmor
 from vlarmor.envs.tabletop import TabletopVecEnv, suite_tasks
-from vlarmor.envs.tabletop.expert import ScriptedExpert
+from vlarmor.envs.tabletop.expert import EXPERTS
 from vlarmor.envs.tabletop.tasks import (
     INIT_STATES_PER_TASK,
     Relabelling,
@@ -46,6 +48,7 @@ from vlarmor.envs.tabletop.tasks import (
     relabellings,
 )
 from vlarmor.errors import VlarmorError
+from vlarmor.probe import Probe
 
 
 @dataclass
@@ -80,11 +83,27 @@ def run_expert(
     perturb: float = 0.0,
     early_close: float = 0.0,
     relabel: int = 0,
+    policy: Probe | None = None,
+    policy_share: float = 0.0,
+    expert: str = "phase",
 ) -> list[Episode]:
     """Roll out the expert on the first ``episodes_per_task`` initial states of every task,
     and on up to ``relabel`` other tasks whose instruction is true of each of those scenes
-    (``tasks.relabellings``, drawn from ``seed``)."""
+    (``tasks.relabellings``, drawn from ``seed``). With a ``policy``, each step executes the
+    policy's action instead of the expert's with probability ``policy_share``, and the label
+    stays the expert's command from the state reached (DAgger, Ross et al., 2011): the
+    demonstrations then show how to recover from the states the policy itself gets into.
+    ``expert``: ``phase`` (``ScriptedExpert``) or ``state`` (``StateExpert``, whose labels
+    depend on the state alone, as DAgger needs)."""
     tasks = suite_tasks(suite)
+    if expert not in EXPERTS:
+        raise VlarmorError(f"unknown expert {expert!r}; known: {', '.join(EXPERTS)}")
+    if policy is not None and expert != "state":
+        raise VlarmorError("DAgger needs --expert state: the phase expert's labels depend on "
+                           "its remembered phase, not on the state the policy drove into")
+    if not 0.0 <= policy_share <= 1.0 or (policy is None) != (policy_share == 0.0):
+        raise VlarmorError(f"a policy share must be in (0, 1] with a policy and 0 without, "
+                           f"got {policy_share}")
     if not 1 <= episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
             f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {episodes_per_task}"
@@ -103,8 +122,9 @@ def run_expert(
             todo += [options[i] for i in sorted(picks)]
     env = TabletopVecEnv(suite, num_envs=min(num_envs, len(todo)), image_size=image_size,
                          camera_jitter=camera_jitter)
-    expert = ScriptedExpert(env, noise=noise, seed=seed, perturb=perturb,
-                            early_close=early_close)
+    labeller = EXPERTS[expert](env, noise=noise, seed=seed, perturb=perturb,
+                               early_close=early_close)
+    share_rng = np.random.default_rng([seed, 20261217])
     running: dict[int, Episode] = {}
     finished: list[Episode] = []
 
@@ -119,7 +139,9 @@ def run_expert(
                  for r in batch]
         env.reset_to_states(slots, [r.task_id for r in batch], [r.state for r in batch],
                             [r.init_state_id for r in batch], seeds)
-        expert.reset(slots)
+        labeller.reset(slots)
+        if policy is not None:
+            policy.reset(slots)
         for e, r in zip(slots, batch, strict=True):
             running[e] = Episode(r.task_id, r.init_state_id,
                                  None if r.task_id == r.source_task else r.source_task,
@@ -130,9 +152,14 @@ def run_expert(
     total = len(todo) + len(running)
     while running:
         obs = env.observation
-        actions, labels = expert.act_and_label()
+        actions, labels = labeller.act_and_label()
+        if policy is not None:
+            with torch.inference_mode():
+                driven = np.asarray(policy.act(obs, env.instructions))
+            take = share_rng.random(env.num_envs) < policy_share
+            actions = np.where(take[:, None], driven, actions)
         if record:
-            s, moving = env.state(), expert.moving()
+            s, moving = env.state(), labeller.moving()
             for e, ep in running.items():
                 ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
                 ep.frames["eye_in_hand_rgb"].append(obs["wrist_rgb"][e])
@@ -157,8 +184,10 @@ def run_expert(
     return finished
 
 
-def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> int:
-    """Write the successful episodes; returns how many were written."""
+def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict,
+               failed_too: bool = False) -> int:
+    """Write the successful episodes (every episode with ``failed_too``: a policy's failures,
+    labelled by the expert, are what DAgger learns from); returns how many were written."""
     tasks = suite_tasks(suite)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -167,7 +196,7 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> i
         data = f.create_group("data")
         total = 0
         for ep in episodes:
-            if not ep.success:
+            if not (ep.success or failed_too):
                 continue
             g = data.create_group(f"demo_{written}")
             n = len(ep.actions)
@@ -177,6 +206,7 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict) -> i
             if ep.source_task is not None:  # the initial state is this task's, relabelled
                 g.attrs["init_state_task"] = ep.source_task
             g.attrs["language_instruction"] = tasks[ep.task_id].instruction
+            g.attrs["success"] = ep.success
             g.create_dataset("actions", data=np.asarray(ep.actions, np.float64))
             g.create_dataset("expert_actions", data=np.asarray(ep.labels, np.float64))
             rewards = np.zeros(n)
@@ -227,8 +257,12 @@ def collect(
     perturb: float = 0.0,
     early_close: float = 0.0,
     relabel: int = 0,
+    policy: Probe | None = None,
+    policy_share: float = 0.0,
+    expert: str = "phase",
 ) -> dict:
-    """Roll out the expert and write the demonstrations; returns a summary."""
+    """Roll out the expert (with a ``policy`` sharing the driving, ``run_expert``) and write
+    the demonstrations; returns a summary."""
     t0 = time.time()
 
     def progress(done: int, total: int) -> None:
@@ -239,17 +273,20 @@ def collect(
 
     episodes = run_expert(suite, episodes_per_task, noise, seed, image_size, camera_jitter,
                           progress=progress, perturb=perturb, early_close=early_close,
-                          relabel=relabel)
+                          relabel=relabel, policy=policy, policy_share=policy_share,
+                          expert=expert)
     print(file=sys.stderr)
-    meta = {"expert_noise": noise, "expert_perturb": perturb, "expert_early_close": early_close,
-            "seed": seed, "relabel": relabel,
+    meta = {"expert": expert, "expert_noise": noise, "expert_perturb": perturb,
+            "expert_early_close": early_close, "seed": seed, "relabel": relabel,
             "image_size": image_size, "camera_jitter": camera_jitter}
-    written = write_hdf5(out, suite, episodes, meta)
+    if policy is not None:
+        meta |= {"policy": policy.name, "policy_share": policy_share}
+    written = write_hdf5(out, suite, episodes, meta, failed_too=policy is not None)
     return {
         "suite": suite,
         "episodes": len(episodes),
         "demos_written": written,
-        "expert_success": written / len(episodes),
+        "expert_success": sum(ep.success for ep in episodes) / len(episodes),
         "out": str(out),
         "seconds": round(time.time() - t0, 1),
     }

@@ -20,7 +20,13 @@ import torch
 import torch.nn.functional as F
 
 from vlarmor.errors import VlarmorError
-from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA, save_checkpoint
+from vlarmor.policies.tiny import (
+    TinyConfig,
+    TinyPolicy,
+    TinyVLA,
+    load_checkpoint,
+    save_checkpoint,
+)
 from vlarmor.policies.tiny.tokenizer import build_vocab
 from vlarmor.runinfo import run_record, sgemm_gflops
 from vlarmor.runstate import load_state, save_state
@@ -43,6 +49,7 @@ class TrainConfig:
     shift: int = 4
     checkpoint_every: int = 250
     seed: int = 0
+    init: str | None = None  # a checkpoint to start from (fine-tuning, e.g. on DAgger data)
 
 
 def is_libero(obs: h5py.Group) -> bool:
@@ -193,7 +200,9 @@ def train(cfg: TrainConfig) -> Path:
                            "tiny-flow")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
-    probe_cfg = TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>", "<act>"])
+    start, start_meta = load_checkpoint(Path(cfg.init), kind) if cfg.init else (None, {})
+    probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
+                                                                   "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
     demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk, probe_cfg.image_size)
     for cam, frames in demos.images.items():
@@ -202,14 +211,23 @@ def train(cfg: TrainConfig) -> Path:
                                f"{cfg.policy} sees {probe_cfg.image_size}x"
                                f"{probe_cfg.image_size} (vlarmor data --image-size)")
     acts = demos.actions.numpy()
-    model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
-    model_cfg.action_dim = acts.shape[1]
-    model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
-    model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
-    model_cfg.proprio_dim = demos.proprio.shape[1]
-    model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
-    model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
-    model = TinyVLA(model_cfg)
+    if start:
+        # the checkpoint keeps its vocabulary and statistics: its outputs mean what they meant
+        new = set(build_vocab(demos.unique_instructions)) - set(start.cfg.vocab)
+        if new or start.cfg.action_dim != acts.shape[1] or (
+                demos.proprio.shape[1] < start.cfg.proprio_dim):
+            raise VlarmorError(f"{cfg.init} does not fit {', '.join(cfg.data)}: "
+                               f"{'words ' + ', '.join(sorted(new)) if new else 'the shapes'}")
+        model, model_cfg = start, start.cfg
+    else:
+        model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
+        model_cfg.action_dim = acts.shape[1]
+        model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
+        model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
+        model_cfg.proprio_dim = demos.proprio.shape[1]
+        model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
+        model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
+        model = TinyVLA(model_cfg)
     policy = TinyPolicy(model, cfg.policy)
     model.train()
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
@@ -258,6 +276,12 @@ def train(cfg: TrainConfig) -> Path:
             _save_state(state_path, model, opt, step, gen)
     model.eval()
     minutes = (time.time() - t0) / 60
+    # a fine-tuned checkpoint's training time includes its starting checkpoint's
+    before = start_meta.get("training", {})
+    total = minutes + before.get("minutes_total", before.get("minutes_this_run", 0.0))
     save_checkpoint(model, out, {"training": {**run_info, "minutes_this_run": round(minutes, 2),
-                                              "steps": cfg.steps}})
+                                              "minutes_total": round(total, 2),
+                                              "steps": cfg.steps},
+                                 **({"init": {"path": cfg.init, "training": before}}
+                                    if cfg.init else {})})
     return out

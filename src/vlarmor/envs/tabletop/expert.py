@@ -16,11 +16,15 @@ import numpy as np
 
 from vlarmor.envs.tabletop import physics, scene
 from vlarmor.envs.tabletop.env import TabletopVecEnv
+from vlarmor.envs.tabletop.tasks import goal_codes
 
 APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT, DONE = range(9)
 CLEAR_HEIGHT = 0.13  # carried objects' bottoms stay above the tallest object
 TOLERANCE = 0.004
 MAX_CLOSE_STEPS = 8
+# within this of its target in x and y, StateExpert corrects sideways at its height instead of
+# going back up (noise would otherwise send it up from every near miss)
+SLIDE = 0.06
 
 
 class ScriptedExpert:
@@ -206,3 +210,85 @@ def _clearance(point: np.ndarray, pos: np.ndarray, objects: list[int]) -> float:
     if not objects:
         return 1.0
     return float(min(np.linalg.norm(point - pos[q, :2]) for q in objects))
+
+
+class StateExpert(ScriptedExpert):
+    """The scripted expert with its goal and phase read from the state at every step instead of
+    remembered: the first goal that does not hold yet, and from where the gripper, its fingers
+    and the object are, whether to approach, descend, close, lift, carry, lower or release.
+
+    ``ScriptedExpert`` is a phase machine: its command depends on the history that brought it
+    to a state. That is fine for driving, and wrong for labelling states it did not drive into
+    (DAgger): where a policy has brought the fingers down to the object, the phase machine is
+    still approaching and asks to go back up and open. This one's command is a function of the
+    state alone, so it labels any state the same way. It does not retreat after a release (a
+    retreat is a memory of having released); it heads for the next object's waypoint instead.
+    """
+
+    def _act_one(self, e: int, s: dict) -> np.ndarray:
+        task = self.env.tasks[e]
+        grip = s["grip_pos"][e]
+        codes = goal_codes(task, len(task.goals))
+        held = s["held"][e]
+        # a goal holds as if nothing were held, unless its own object is: a cube put in the
+        # bowl stays put in it while the next goal carries the bowl away
+        holds, nothing_held = np.zeros(1, np.bool_), np.full(1, -1, np.int64)
+        for g in range(len(task.goals)):
+            physics.satisfied(codes[g][None, None], s["obj_pos"][e : e + 1],
+                              s["rest_on"][e : e + 1], nothing_held, physics.REGION_ARRAY,
+                              holds)
+            if not holds[0] or held == task.goals[g][1]:
+                break
+        else:
+            self.goal[e], self.phase[e] = len(task.goals), DONE
+            return np.array([0.0, 0.0, 0.0, -1.0])
+        self.goal[e] = g
+        pred, a, b = task.goals[g]
+        if held >= 0 and held != a:  # the wrong object: let it go where it is
+            self.phase[e] = RELEASE
+            return np.array([0.0, 0.0, 0.0, -1.0])
+        obj = s["obj_pos"][e, a]
+        half = self._cat["half"][s["obj_cat"][e, a]]
+        near = 1.5 * TOLERANCE  # looser than the phase machine's, so that noise does not flip it
+        if held == a:
+            px, py, top = self._place_target(e, s, pred, a, b)
+            offset = obj[2] - grip[2]
+            release_z = top + 0.012 - offset
+            xy_err = max(abs(px - grip[0]), abs(py - grip[1]))
+            if xy_err < near and abs(release_z - grip[2]) < near:
+                self.phase[e] = RELEASE
+                return np.array([0.0, 0.0, 0.0, -1.0])
+            carry_z = CLEAR_HEIGHT - offset
+            if xy_err < near:
+                self.phase[e], target = LOWER, np.array([px, py, release_z])
+            elif xy_err < SLIDE:
+                self.phase[e] = CARRY
+                target = np.array([px, py, np.clip(grip[2], release_z, carry_z)])
+            elif obj[2] < CLEAR_HEIGHT - 2 * TOLERANCE:
+                self.phase[e], target = LIFT, np.array([grip[0], grip[1], carry_z])
+            else:
+                self.phase[e], target = CARRY, np.array([px, py, carry_z])
+            return self._towards(target, grip, 1.0)
+        grasp_z = obj[2] + min(0.35 * half[2], 0.015)
+        xy_err = max(abs(obj[0] - grip[0]), abs(obj[1] - grip[1]))
+        if xy_err < near and abs(grasp_z - grip[2]) < near:
+            # closing grasps the object when the fingers pass its width: above it, close;
+            # already narrower (closed on nothing), open first
+            self.phase[e] = CLOSE
+            width = 2.0 * min(half[0], half[1])
+            return np.array([0.0, 0.0, 0.0, 1.0 if s["grip_width"][e] > width else -1.0])
+        above = grasp_z + 0.08
+        if xy_err < 0.01:
+            self.phase[e], target = DESCEND, np.array([obj[0], obj[1], grasp_z])
+        else:
+            z = np.clip(grip[2], grasp_z, above) if xy_err < SLIDE else above
+            self.phase[e], target = APPROACH, np.array([obj[0], obj[1], z])
+        return self._towards(target, grip, -1.0)
+
+    @staticmethod
+    def _towards(target: np.ndarray, grip: np.ndarray, grip_cmd: float) -> np.ndarray:
+        delta = np.clip((target - grip) / scene.MAX_DELTA, -1.0, 1.0)
+        return np.array([delta[0], delta[1], delta[2], grip_cmd])
+
+
+EXPERTS = {"phase": ScriptedExpert, "state": StateExpert}
