@@ -174,6 +174,10 @@ class ScriptedExpert:
                 self.phase[e] = {APPROACH: DESCEND, DESCEND: CLOSE, LIFT: CARRY,
                                  CARRY: LOWER, LOWER: RELEASE}[phase]
                 self.timer[e] = 0
+        return self._towards(target, grip, grip_cmd)
+
+    @staticmethod
+    def _towards(target: np.ndarray, grip: np.ndarray, grip_cmd: float) -> np.ndarray:
         delta = np.clip((target - grip) / scene.MAX_DELTA, -1.0, 1.0)
         return np.array([delta[0], delta[1], delta[2], grip_cmd])
 
@@ -284,11 +288,6 @@ class StateExpert(ScriptedExpert):
             z = np.clip(grip[2], grasp_z, above) if xy_err < SLIDE else above
             self.phase[e], target = APPROACH, np.array([obj[0], obj[1], z])
         return self._towards(target, grip, -1.0)
-
-    @staticmethod
-    def _towards(target: np.ndarray, grip: np.ndarray, grip_cmd: float) -> np.ndarray:
-        delta = np.clip((target - grip) / scene.MAX_DELTA, -1.0, 1.0)
-        return np.array([delta[0], delta[1], delta[2], grip_cmd])
 
 
 EXPERTS = {"phase": ScriptedExpert, "state": StateExpert}
