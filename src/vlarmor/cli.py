@@ -101,7 +101,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     data = [d for arg in args.data for d in arg.split(",") if d]
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                      init=args.init)
+                      init=args.init, early_frames=args.early_frames,
+                      early_share=args.early_share)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -590,6 +591,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init", help="start from this checkpoint directory (fine-tuning), its "
                                   "vocabulary and statistics kept")
+    p.add_argument("--early-share", type=float, default=0.0,
+                   help="share of every batch drawn from the first --early-frames frames of "
+                        "each demonstration, where the instruction decides which object to "
+                        "go for (default 0: uniform over all frames)")
+    p.add_argument("--early-frames", type=int, default=5)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")

@@ -50,6 +50,10 @@ class TrainConfig:
     checkpoint_every: int = 250
     seed: int = 0
     init: str | None = None  # a checkpoint to start from (fine-tuning, e.g. on DAgger data)
+    # a share of every batch drawn from the first ``early_frames`` frames of each demonstration:
+    # there the scene alone does not tell which object to go for, the instruction does
+    early_frames: int = 5
+    early_share: float = 0.0
 
 
 def is_libero(obs: h5py.Group) -> bool:
@@ -118,6 +122,7 @@ class Demos:
         self.proprio = torch.from_numpy(np.concatenate(proprio))
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
+        self.frame_in_demo = torch.from_numpy(np.concatenate([np.arange(len(d)) for d in demo_of]))
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
@@ -198,6 +203,9 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.policy not in ("tiny-ar", "tiny-oft", "tiny-flow"):
         raise VlarmorError(f"unknown policy {cfg.policy!r}; vlarmor trains tiny-ar, tiny-oft, "
                            "tiny-flow")
+    if not 0.0 <= cfg.early_share <= 1.0 or cfg.early_frames < 1:
+        raise VlarmorError(f"--early-share must lie in [0, 1] and --early-frames be at least 1 "
+                           f"(got {cfg.early_share:g}, {cfg.early_frames})")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     start, start_meta = load_checkpoint(Path(cfg.init), kind) if cfg.init else (None, {})
@@ -210,6 +218,8 @@ def train(cfg: TrainConfig) -> Path:
             raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
                                f"{cfg.policy} sees {probe_cfg.image_size}x"
                                f"{probe_cfg.image_size} (vlarmor data --image-size)")
+    early = torch.nonzero(demos.frame_in_demo < cfg.early_frames).flatten()
+    n_early = round(cfg.early_share * cfg.batch_size)
     acts = demos.actions.numpy()
     if start:
         # the checkpoint keeps its vocabulary and statistics: its outputs mean what they meant
@@ -252,6 +262,8 @@ def train(cfg: TrainConfig) -> Path:
         for group in opt.param_groups:
             group["lr"] = lr
         idx = torch.randint(0, len(demos), (cfg.batch_size,), generator=gen)
+        if n_early:
+            idx[:n_early] = early[torch.randint(0, len(early), (n_early,), generator=gen)]
         batch = {
             "images": {c: augment(demos.images[c][idx].permute(0, 3, 1, 2).float() / 255,
                                   cfg.shift, gen) for c in model_cfg.cameras},
