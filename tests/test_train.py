@@ -154,3 +154,25 @@ def test_fine_tuning_starts_from_a_checkpoint_and_keeps_its_vocabulary(demos, tm
     collect("object", 1, other)
     with pytest.raises(VlarmorError, match="does not fit .*words"):
         train(TrainConfig("tiny-ar", [str(other)], str(tmp_path / "o"), steps=1, init=str(first)))
+
+
+def test_early_share_draws_that_share_of_each_batch_from_the_first_frames(demos, tmp_path,
+                                                                          monkeypatch):
+    d = train_module.Demos([demos], ("agentview", "wrist"), 1, 64)
+    early = {tuple(p) for p in d.proprio[d.frame_in_demo < 2].tolist()}
+    loss_of = train_module.loss_of
+    seen = []
+
+    def recording(policy, batch, gen, cfg):
+        seen.append([tuple(p) in early for p in batch["proprio"].tolist()])
+        return loss_of(policy, batch, gen, cfg)
+
+    monkeypatch.setattr(train_module, "loss_of", recording)
+    cfg = dict(policy="tiny-ar", data=[demos], steps=3, batch_size=8, early_frames=2)
+    train(TrainConfig(out=str(tmp_path / "half"), early_share=0.5, **cfg))
+    assert all(all(batch[:4]) for batch in seen)
+    seen.clear()
+    train(TrainConfig(out=str(tmp_path / "uniform"), **cfg))
+    assert not all(all(batch) for batch in seen)
+    with pytest.raises(VlarmorError, match="--early-share must lie in"):
+        train(TrainConfig(out=str(tmp_path / "bad"), early_share=1.5, **cfg))
