@@ -444,8 +444,12 @@ def _demo_policy_fr(out: Path, episodes: int) -> None:
     results = []
     for suite in SUITES:
         meta = json.loads((checkpoint_dir("tiny-ar", suite) / "config.json").read_text())
-        print(f"    {suite}: {meta['training']['train_config']['steps']} steps, "
-              f"{meta['training']['minutes_this_run']:.0f} min of training")
+        training = meta["training"]
+        steps = f"{training['train_config']['steps']} steps"
+        if "init" in meta:  # fine-tuned: its start's training counts too
+            steps = f"{meta['init']['training']['train_config']['steps']} + {steps} (fine-tuned)"
+        minutes = training.get("minutes_total", training["minutes_this_run"])
+        print(f"    {suite}: {steps}, {minutes:.0f} min of training")
         cfg = EvalConfig("tiny-ar", suite, episodes, [0])
         results.append(evaluate(cfg, load_policy("tiny-ar", suite), out / "evaluate" / suite))
     table = fr_table(results)
