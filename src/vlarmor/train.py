@@ -88,7 +88,7 @@ class Demos:
     def __init__(self, paths: list[str], cameras: tuple[str, ...], chunk: int,
                  image_size: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-        actions, proprio, instructions, chunk_idx, demo_of = [], [], [], [], []
+        actions, proprio, instructions, chunk_idx, demo_of, frame = [], [], [], [], [], []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -115,6 +115,7 @@ class Demos:
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
+                    frame.append(t)
                     chunk_idx.append(start + np.minimum(t[:, None] + np.arange(chunk), n - 1))
                     start += n
         self.images = {c: torch.from_numpy(np.concatenate(v)) for c, v in images.items()}
@@ -122,7 +123,7 @@ class Demos:
         self.proprio = torch.from_numpy(np.concatenate(proprio))
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
-        self.frame_in_demo = torch.from_numpy(np.concatenate([np.arange(len(d)) for d in demo_of]))
+        self.frame_in_demo = torch.from_numpy(np.concatenate(frame))
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
