@@ -20,21 +20,6 @@ from vlarmor.envs.tabletop.tasks import goal_codes
 from vlarmor.policies import load_policy
 
 
-def goal_holds(codes: np.ndarray, state: dict) -> np.ndarray:
-    """[N, G]: goal g of environment n holds now (the checker of the environment, one goal at
-    a time; unused goals never hold)."""
-    n, g_max = codes.shape[:2]
-    out = np.zeros((n, g_max), bool)
-    for g in range(g_max):
-        one = np.full_like(codes, -1)
-        one[:, 0] = codes[:, g]
-        now = np.zeros(n, np.bool_)
-        physics.satisfied(one, state["obj_pos"], state["rest_on"], state["held"],
-                          physics.REGION_ARRAY, now)
-        out[:, g] = now & (codes[:, g, 0] >= 0)
-    return out
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--policy", default="tiny-ar")
@@ -66,7 +51,10 @@ def main() -> None:
             action = policy.act(obs, env.instructions)
         obs, _, terminated, truncated, _ = env.step(np.asarray(action))
         state = env.state()
-        ever |= goal_holds(codes, state) & ~ended[:, None]
+        holds = np.zeros(codes.shape[:2], bool)
+        physics.goals_hold(codes, state["obj_pos"], state["rest_on"], state["held"],
+                           physics.REGION_ARRAY, holds)
+        ever |= holds & ~ended[:, None]
         first = np.where((first < 0) & (state["held"] >= 0) & ~ended, state["held"], first)
         success |= terminated
         ended |= terminated | truncated

@@ -13,6 +13,7 @@ import torch
 
 from vlarmor.envs.tabletop import SUITES, suite_tasks
 from vlarmor.evaluate import EvalConfig, evaluate, failure_rates
+from vlarmor.evaluate.ledger import Ledger
 from vlarmor.policies import load_policy
 from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
@@ -36,6 +37,26 @@ def test_failure_rates():
     assert fr["fr_std"] == pytest.approx(0.35355, abs=1e-4)
     assert fr["tasks"] == {"0": 0.5, "1": 1.0}
     assert fr["episodes"] == 4
+    assert "goal_progress" not in fr  # rows without goal counts (LIBERO, older ledgers)
+    # with the task's goals and those reached: two of two, one of two, none of two (x2)
+    rows = [(*r, 2, k) for r, k in zip(rows, (2, 1, 0, 0), strict=True)]
+    fr = failure_rates(rows, [0, 1])
+    assert fr["goal_progress"] == 0.375
+    assert fr["goal_progress_tasks"] == {"0": 0.5, "1": 0.25}
+
+
+def test_a_ledger_from_before_the_goal_columns_gains_them_and_keeps_its_rows(tmp_path):
+    path = tmp_path / "ledger.sqlite"
+    with sqlite3.connect(path) as db:
+        db.execute("CREATE TABLE episodes (seed INTEGER NOT NULL, task_id INTEGER NOT NULL, "
+                   "episode INTEGER NOT NULL, init_state_id INTEGER NOT NULL, "
+                   "success INTEGER NOT NULL, steps INTEGER NOT NULL, "
+                   "PRIMARY KEY (seed, task_id, episode))")
+        db.execute("INSERT INTO episodes VALUES (0, 0, 0, 0, 1, 7)")
+    ledger = Ledger(path)
+    ledger.record([(0, 0, 0, 0, False, 9, 1, 0), (0, 0, 1, 1, True, 5, 2, 2)])
+    assert ledger.rows() == [(0, 0, 0, 0, 1, 7, None, None), (0, 0, 1, 1, 1, 5, 2, 2)]
+    ledger.close()
 
 
 def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):
@@ -43,6 +64,8 @@ def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):
     cfg = EvalConfig(spec, "goal", episodes_per_task=1, seeds=[0], num_envs=10)
     r = evaluate(cfg, load_policy(spec), tmp_path / "run", quiet=True)
     assert r["episodes"] == 10 and 0.0 <= r["fr_mean"] <= 1.0
+    # goal's tasks have one goal each: reaching it is succeeding
+    assert r["goal_progress"] == pytest.approx(1 - r["fr_mean"])
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["config"]["suite"] == "goal" and "commit" in saved["run"]
     assert (tmp_path / "run" / "results.json").is_file()

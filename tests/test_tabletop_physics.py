@@ -136,6 +136,18 @@ def test_predicates():
     goals[0, 0] = (physics.ON, 1, 0)
     physics.satisfied(goals, pos, rest, np.array([1]), physics.REGION_ARRAY, out)
     assert not out[0]  # a held object is not "on" anything
+    # every case at once, one goal each: goals_hold agrees, satisfied is their conjunction
+    goals = np.array([list(cases)])
+    holds = np.zeros((1, len(cases)), bool)
+    physics.goals_hold(goals, pos, rest, held, physics.REGION_ARRAY, holds)
+    assert holds[0].tolist() == list(cases.values())
+    physics.satisfied(goals, pos, rest, held, physics.REGION_ARRAY, out)
+    assert not out[0]
+    goals = np.array([[g for g, ok in cases.items() if ok] + [(-1, -1, -1)]])
+    physics.satisfied(goals, pos, rest, held, physics.REGION_ARRAY, out)
+    holds = np.zeros(goals.shape[:2], bool)
+    physics.goals_hold(goals, pos, rest, held, physics.REGION_ARRAY, holds)
+    assert out[0] and holds[0].tolist() == [True] * (goals.shape[1] - 1) + [False]  # unused
 
 
 def test_goal_codes_cover_every_task():

@@ -56,9 +56,23 @@ def test_expert_solves_every_task(suite, kind):
     env.reset(seed=0, options={"task_ids": [i % 10 for i in range(20)],
                                "init_state_ids": [3 + i // 10 * 20 for i in range(20)]})
     expert = EXPERTS[kind](env, noise=0.1, seed=0, perturb=0.05)
-    while env.step(expert.act())[4]["active"].any():
+    while (info := env.step(expert.act())[4])["active"].any():
         pass
     assert env._success.all(), np.flatnonzero(~env._success)
+    goals = [len(t.goals) for t in env.tasks]
+    assert info["goals"].tolist() == goals and info["goals_reached"].tolist() == goals
+
+
+def test_a_long_episode_reports_its_first_goal_before_it_succeeds():
+    env = TabletopVecEnv("long", num_envs=10)
+    env.reset(seed=0, options={"task_ids": list(range(10)), "init_state_ids": [0] * 10})
+    expert = ScriptedExpert(env, noise=0.0, seed=0)
+    partway = np.zeros(10, bool)  # one goal reached, the episode still running
+    while (info := env.step(expert.act())[4])["active"].any():
+        partway |= info["active"] & (info["goals_reached"] == 1)
+    assert (info["goals"] == 2).all() and partway.all() and env._success.all()
+    env.reset_envs([0], [0], [1], [0])
+    assert env._info()["goals_reached"][0] == 0  # a reset forgets them
 
 
 def test_perturbation_bursts_push_off_course_and_the_labels_correct_them():

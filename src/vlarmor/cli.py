@@ -203,11 +203,18 @@ def _seeds(arg: str) -> list[int]:
 
 
 def fr_table(results: list[dict]) -> str:
-    lines = ["| policy | suite | condition | FR mean | FR std | episodes |",
-             "|---|---|---|---|---|---|"]
+    """The FR table; with goal counts in the ledger, also the share of the tasks' goals that
+    held at some step (partial progress on multi-goal tasks)."""
+    progress = any("goal_progress" in r for r in results)
+    lines = ["| policy | suite | condition | FR mean | FR std | episodes |"
+             + (" goals reached |" if progress else ""),
+             "|---|---|---|---|---|---|" + ("---|" if progress else "")]
     for r in results:
-        lines.append(f"| {r['policy']} | {r['suite']} | {r['condition']} | "
-                     f"{100 * r['fr_mean']:.1f}% | {100 * r['fr_std']:.1f} | {r['episodes']} |")
+        line = (f"| {r['policy']} | {r['suite']} | {r['condition']} | "
+                f"{100 * r['fr_mean']:.1f}% | {100 * r['fr_std']:.1f} | {r['episodes']} |")
+        if progress:
+            line += f" {100 * r['goal_progress']:.1f}% |" if "goal_progress" in r else " - |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -270,7 +277,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             _heatmaps(local, cfg, texture, (out or cfg.default_dir()))
         if args.json:
             print(json.dumps({k: r[k] for k in ("policy", "suite", "condition", "fr_mean",
-                                                "fr_std", "episodes", "tasks")}))
+                                                "fr_std", "episodes", "tasks", "goal_progress")
+                              if k in r}))
     if not args.json:
         print(fr_table(results))
 

@@ -64,7 +64,7 @@ class SimWorker:
 
     def step(self, actions: np.ndarray):
         obs, _, term, trunc, info = self.env.step(actions)
-        return obs, term, trunc, info["steps"]
+        return obs, term, trunc, {k: info[k] for k in PROGRESS if k in info}
 
     def place_patch(self, texture, side_cm, env_ids, seeds):
         self.env.place_patch(texture, side_cm, env_ids, seeds)
@@ -75,6 +75,8 @@ class SimWorker:
             self.env.close()
 
 
+# what a worker's step reports per slot besides the outcome (LIBERO has no goal counts)
+PROGRESS = ("steps", "goals", "goals_reached")
 MAX_REPLACEMENTS = 3  # per worker and run: a worker that keeps dying is a bug, not bad luck
 
 
@@ -179,18 +181,18 @@ class RayVecEnv:
         calls = {w: worker.step.remote(actions[a:b]) for w, (worker, a, b) in
                  enumerate(zip(self.workers, self.starts[:-1], self.starts[1:], strict=True))}
         term, trunc = np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
-        steps = np.zeros(self.num_envs, int)
-        restarted = np.zeros(self.num_envs, bool)
+        info = {"restarted": np.zeros(self.num_envs, bool)}
         for w, result in self._results(calls).items():
             a, b = self.starts[w], self.starts[w + 1]
             if result is None:
-                restarted[a:b] = True
+                info["restarted"][a:b] = True
                 continue
             self._obs[w] = result[0]
-            term[a:b], trunc[a:b], steps[a:b] = result[1:]
+            term[a:b], trunc[a:b] = result[1:3]
+            for k, v in result[3].items():
+                info.setdefault(k, np.zeros(self.num_envs, int))[a:b] = v
         self._gather()
-        return (self.observation, np.zeros(self.num_envs), term, trunc,
-                {"steps": steps, "restarted": restarted})
+        return self.observation, np.zeros(self.num_envs), term, trunc, info
 
     def place_patch(self, texture, side_cm: float, env_ids, seeds) -> None:
         groups = self._select(env_ids, seeds)

@@ -77,7 +77,7 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
     by_seed = {s: [1 - r[4] for r in rows if r[0] == s] for s in seeds}
     per_seed = [float(np.mean(v)) for v in by_seed.values() if v]
     tasks = sorted({r[1] for r in rows})
-    return {
+    out = {
         "fr_mean": float(np.mean(per_seed)) if per_seed else float("nan"),
         "fr_std": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
         "fr_per_seed": dict(zip(map(str, seeds), per_seed, strict=False)),
@@ -85,6 +85,15 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
         "episodes": len(rows),
         "mean_steps": float(np.mean([r[5] for r in rows])) if rows else 0.0,
     }
+    # partial progress (a long task has two goals): the share of a task's goals that held at
+    # some step, over the episodes whose ledger rows say
+    known = [r for r in rows if len(r) > 7 and r[6]]
+    if known:
+        out["goal_progress"] = float(np.mean([r[7] / r[6] for r in known]))
+        out["goal_progress_tasks"] = {
+            str(t): float(np.mean([r[7] / r[6] for r in known if r[1] == t]))
+            for t in sorted({r[1] for r in known})}
+    return out
 
 
 def weights_digest(policy) -> str:
@@ -288,8 +297,12 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
                     policy.reset(again)
             ended = [e for e in ids if term[e] or trunc[e]]
             if ended:
-                # (seed, task, trial, initial state = trial, success, steps)
-                ledger.record([(*slots[e], slots[e][2], bool(term[e]), int(info["steps"][e]))
+                # (seed, task, trial, initial state = trial, success, steps, goals, reached)
+                goals = info.get("goals")
+                reached = info.get("goals_reached")
+                ledger.record([(*slots[e], slots[e][2], bool(term[e]), int(info["steps"][e]),
+                                None if goals is None else int(goals[e]),
+                                None if reached is None else int(reached[e]))
                                for e in ended])
                 for e in ended:
                     del slots[e]

@@ -154,6 +154,7 @@ class TabletopVecEnv:
         self._held_offset = np.zeros((n, 3))
         self._opening = np.zeros(n, np.int64)
         self._goals = np.full((n, MAX_GOALS, 3), -1, np.int64)
+        self._goals_reached = np.zeros((n, MAX_GOALS), np.bool_)  # held at some step
         self._prims = np.zeros((n, m + render.N_GRIPPER_PRIMS, render.PRIM_FIELDS))
         self._active = np.zeros(n, np.bool_)
         self._success = np.zeros(n, np.bool_)
@@ -290,6 +291,7 @@ class TabletopVecEnv:
         self._held[e] = -1
         self._opening[e] = 0
         self._goals[e] = goal_codes(task, MAX_GOALS)
+        self._goals_reached[e] = False
         self._active[e] = True
         self._success[e] = False
         self._truncated[e] = False
@@ -399,10 +401,12 @@ class TabletopVecEnv:
         # opening alone does not: a release and a grasp pass through nearly the same widths
         self._finger_speed[was_active] = (self._grip_width - width_before)[was_active]
         self._steps += was_active
-        done_now = np.zeros(self.num_envs, np.bool_)
-        physics.satisfied(
-            self._goals, self._obj_pos, self._rest_on, self._held, physics.REGION_ARRAY, done_now
+        holds = np.zeros((self.num_envs, MAX_GOALS), np.bool_)
+        physics.goals_hold(
+            self._goals, self._obj_pos, self._rest_on, self._held, physics.REGION_ARRAY, holds
         )
+        self._goals_reached |= holds & was_active[:, None]
+        done_now = (holds | (self._goals[:, :, 0] < 0)).all(axis=1)
         self._success |= done_now & was_active
         self._truncated |= was_active & ~self._success & (self._steps >= self._max_steps)
         self._active &= ~(self._success | self._truncated)
@@ -448,6 +452,9 @@ class TabletopVecEnv:
             "task_id": self.task_ids.copy(),
             "init_state_id": self.init_state_ids.copy(),
             "instruction": self.instructions,
+            # how far an episode got: its task's goals, and those that held at some step
+            "goals": (self._goals[:, :, 0] >= 0).sum(axis=1),
+            "goals_reached": self._goals_reached.sum(axis=1),
         }
         return info
 

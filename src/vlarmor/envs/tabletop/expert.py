@@ -236,12 +236,11 @@ class StateExpert(ScriptedExpert):
         held = s["held"][e]
         # a goal holds as if nothing were held, unless its own object is: a cube put in the
         # bowl stays put in it while the next goal carries the bowl away
-        holds, nothing_held = np.zeros(1, np.bool_), np.full(1, -1, np.int64)
+        holds = np.zeros((1, len(codes)), np.bool_)
+        physics.goals_hold(codes[None], s["obj_pos"][e : e + 1], s["rest_on"][e : e + 1],
+                           np.full(1, -1, np.int64), physics.REGION_ARRAY, holds)
         for g in range(len(task.goals)):
-            physics.satisfied(codes[g][None, None], s["obj_pos"][e : e + 1],
-                              s["rest_on"][e : e + 1], nothing_held, physics.REGION_ARRAY,
-                              holds)
-            if not holds[0] or held == task.goals[g][1]:
+            if not holds[0, g] or held == task.goals[g][1]:
                 break
         else:
             self.goal[e], self.phase[e] = len(task.goals), DONE

@@ -163,32 +163,46 @@ def step(actions, active, obj_pos, obj_yaw, obj_cat, rest_on, grip_pos, grip_wid
                 held_offset[n, k] = obj_pos[n, best, k] - new[k]
 
 
+@njit(cache=True, inline="always")
+def _goal_holds(n, code, a, b, obj_pos, rest_on, held, regions):
+    """Goal predicate (code, a, b) holds in environment n. Nothing counts as placed while it,
+    or what it rests on, is in the fingers."""
+    if held[n] == a or (held[n] >= 0 and _chain_reaches(rest_on[n], a, held[n])):
+        return False
+    if code == ON:
+        return rest_on[n, a] == b
+    if code == IN:
+        return _chain_reaches(rest_on[n], a, b)
+    if code == AT_REGION:
+        x, y = obj_pos[n, a, 0], obj_pos[n, a, 1]
+        return regions[b, 0] <= x <= regions[b, 1] and regions[b, 2] <= y <= regions[b, 3]
+    if held[n] == b:
+        return False
+    gap = obj_pos[n, a, 0] - obj_pos[n, b, 0]
+    same_row = abs(obj_pos[n, a, 1] - obj_pos[n, b, 1]) <= SIDE_BAND
+    return same_row and (gap <= -SIDE_GAP if code == LEFT_OF else gap >= SIDE_GAP)
+
+
+@njit(cache=True)
+def goals_hold(goals, obj_pos, rest_on, held, regions, out):
+    """out[n, g] = goal g of environment n holds now; False where the code is -1 (unused).
+    goals [N, G, 3]."""
+    for n in range(goals.shape[0]):
+        for g in range(goals.shape[1]):
+            code = goals[n, g, 0]
+            out[n, g] = code >= 0 and _goal_holds(n, code, goals[n, g, 1], goals[n, g, 2],
+                                                  obj_pos, rest_on, held, regions)
+
+
 @njit(cache=True)
 def satisfied(goals, obj_pos, rest_on, held, regions, out):
     """out[n] = every goal predicate of environment n holds. goals [N, G, 3], code -1 unused."""
-    n_env = goals.shape[0]
-    for n in range(n_env):
+    for n in range(goals.shape[0]):
         ok = True
         for g in range(goals.shape[1]):
-            code, a, b = goals[n, g, 0], goals[n, g, 1], goals[n, g, 2]
-            if code < 0:
-                continue
-            if held[n] == a or (held[n] >= 0 and _chain_reaches(rest_on[n], a, held[n])):
+            code = goals[n, g, 0]
+            if code >= 0 and not _goal_holds(n, code, goals[n, g, 1], goals[n, g, 2],
+                                             obj_pos, rest_on, held, regions):
                 ok = False
-            elif code == ON:
-                ok = rest_on[n, a] == b
-            elif code == IN:
-                ok = _chain_reaches(rest_on[n], a, b)
-            elif code == AT_REGION:
-                x, y = obj_pos[n, a, 0], obj_pos[n, a, 1]
-                ok = regions[b, 0] <= x <= regions[b, 1] and regions[b, 2] <= y <= regions[b, 3]
-            else:
-                if held[n] == b:
-                    ok = False
-                else:
-                    gap = obj_pos[n, a, 0] - obj_pos[n, b, 0]
-                    same_row = abs(obj_pos[n, a, 1] - obj_pos[n, b, 1]) <= SIDE_BAND
-                    ok = same_row and (gap <= -SIDE_GAP if code == LEFT_OF else gap >= SIDE_GAP)
-            if not ok:
                 break
         out[n] = ok
