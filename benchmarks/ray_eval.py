@@ -10,17 +10,23 @@ start (their environments and the policy's load) but not Ray's own start, which 
 pays once. A Ray worker renders with one thread (it holds one CPU); the local run renders
 with Mesa's default, a thread per core.
 
+On a shared machine the wall times of the same run vary by up to a third within an hour, so
+the Ray runs repeat ``--repeats`` times, 1 worker and ``--workers`` alternately (the
+order swapped each repeat), and the speedup is the median of the paired ratios; every pair's
+times are recorded. The local run is made once.
+
 LIBERO's episodes run a tiny-ar with random weights made here with LIBERO's 7-dim actions and
 8-dim state (a throughput measurement: it never succeeds, every episode runs to
 ``--max-steps``); the tabletop's the shipped tiny-ar on the object suite.
 
-    python benchmarks/ray_eval.py --workers 2
+    python benchmarks/ray_eval.py [--workers 2] [--max-steps 60] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import sqlite3
+import statistics
 import sys
 import tempfile
 import time
@@ -58,34 +64,46 @@ def ledger(run_dir: Path) -> list[tuple]:
         return sorted(db.execute("SELECT * FROM episodes"))
 
 
-def compare(name: str, cfg: EvalConfig, workers: int, scratch: Path) -> dict:
+def run_once(name: str, cfg: EvalConfig, ray, workers: int, run_dir: Path) -> tuple:
+    """(wall seconds, ledger rows) of one evaluation: local (``workers`` 0) or on Ray."""
+    t0 = time.time()
+    if workers == 0:
+        r = evaluate(cfg, load_policy(cfg.policy, cfg.suite), run_dir, quiet=True)
+    else:
+        policy = RemotePolicy(ray, cfg.policy, cfg.suite)
+        r = evaluate(EvalConfig(**{**cfg.__dict__, "workers": workers}), policy, run_dir,
+                     quiet=True)
+        policy.close()
+    seconds, rows = time.time() - t0, ledger(run_dir)
+    print(f"[ray_eval] {name} {run_dir.name}: {r['episodes']} episodes, "
+          f"{sum(row[5] for row in rows)} steps, {seconds:.1f} s", file=sys.stderr, flush=True)
+    return seconds, rows
+
+
+def compare(name: str, cfg: EvalConfig, workers: int, repeats: int, scratch: Path) -> dict:
     ray = connect(None, workers)
-    rows, seconds = {}, {}
-    for mode, n in (("local", 0), ("ray_1", 1), (f"ray_{workers}", workers)):
-        run_dir = scratch / f"{name}_{mode}"
-        t0 = time.time()
-        if n == 0:
-            r = evaluate(cfg, load_policy(cfg.policy, cfg.suite), run_dir, quiet=True)
-        else:
-            policy = RemotePolicy(ray, cfg.policy, cfg.suite)
-            r = evaluate(EvalConfig(**{**cfg.__dict__, "workers": n}), policy, run_dir,
-                         quiet=True)
-            policy.close()
-        seconds[mode] = time.time() - t0
-        rows[mode] = ledger(run_dir)
-        steps = sum(row[5] for row in rows[mode])
-        print(f"[ray_eval] {name} {mode}: {r['episodes']} episodes, {steps} steps, "
-              f"{seconds[mode]:.1f} s", file=sys.stderr, flush=True)
-    steps = sum(row[5] for row in rows["local"])
-    many = f"ray_{workers}"
-    return {"episodes": len(rows["local"]), "env_steps": steps, "num_envs": cfg.num_envs,
-            "workers": workers,
-            **{f"seconds_{m}": round(t, 1) for m, t in seconds.items()},
-            **{f"episodes_per_min_{m}": round(len(rows[m]) / t * 60, 2)
-               for m, t in seconds.items()},
-            "speedup": round(seconds["ray_1"] / seconds[many], 2),
-            "speedup_vs_local": round(seconds["local"] / seconds[many], 2),
-            "same_episodes": all(r == rows["local"] for r in rows.values())}
+    local, rows = run_once(name, cfg, ray, 0, scratch / f"{name}_local")
+    seconds: dict[int, list[float]] = {1: [], workers: []}
+    same = True
+    for r in range(repeats):
+        for n in (1, workers) if r % 2 == 0 else (workers, 1):
+            t, got = run_once(name, cfg, ray, n, scratch / f"{name}_ray{n}_{r}")
+            seconds[n].append(t)
+            same &= got == rows
+    ratios = [a / b for a, b in zip(seconds[1], seconds[workers], strict=True)]
+    many = statistics.median(seconds[workers])
+    return {"episodes": len(rows), "env_steps": sum(row[5] for row in rows),
+            "num_envs": cfg.num_envs, "workers": workers, "repeats": repeats,
+            "seconds_local": round(local, 1),
+            "seconds_ray_1": [round(t, 1) for t in seconds[1]],
+            f"seconds_ray_{workers}": [round(t, 1) for t in seconds[workers]],
+            "episodes_per_min_local": round(len(rows) / local * 60, 2),
+            "episodes_per_min_ray_1": round(len(rows) / statistics.median(seconds[1]) * 60, 2),
+            f"episodes_per_min_ray_{workers}": round(len(rows) / many * 60, 2),
+            "paired_speedups": [round(x, 2) for x in ratios],
+            "speedup": round(statistics.median(ratios), 2),
+            "speedup_vs_local": round(local / many, 2),
+            "same_episodes": same}
 
 
 def main() -> None:
@@ -93,6 +111,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--max-steps", type=int, default=60, help="LIBERO steps per episode")
     parser.add_argument("--libero-episodes-per-task", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     t0 = time.time()
     ray = connect(None, args.workers)
@@ -105,8 +124,9 @@ def main() -> None:
                                 num_envs=n, env="libero", max_steps=args.max_steps,
                                 task_ids=[0, 1])
         tabletop_cfg = EvalConfig("tiny-ar", "object", 2, [0], num_envs=20)
-        results = {"libero": compare("libero", libero_cfg, args.workers, scratch),
-                   "tabletop": compare("tabletop", tabletop_cfg, args.workers, scratch)}
+        results = {"libero": compare("libero", libero_cfg, args.workers, args.repeats, scratch),
+                   "tabletop": compare("tabletop", tabletop_cfg, args.workers, args.repeats,
+                                       scratch)}
     ray.shutdown()
     # shared/BENCHMARKS.md's name for issue 6's bar (it lists it under libero.json; the
     # expert's benchmark and this one are separate scripts, so it is recorded here)
