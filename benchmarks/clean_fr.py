@@ -66,6 +66,28 @@ def kept_rows(policies: list[str], suites: list[str]) -> dict[tuple[str, str], d
     return rows
 
 
+def has_checkpoint(name: str, suite: str) -> bool:
+    try:
+        checkpoint_dir(name, suite)
+    except VlarmorError:
+        return False
+    return True
+
+
+def kept_missing(policies: list[str], suites: list[str]) -> dict[str, dict[str, str]]:
+    """The existing result file's policies and suites without a checkpoint that this run
+    does not look at again and that still have none (so that --update keeps saying which
+    rows cannot exist)."""
+    path = RESULTS / "clean_fr.json"
+    if not path.is_file():
+        return {}
+    old = json.loads(path.read_text())["details"].get("without_checkpoints", {})
+    return {name: kept for name, by_suite in old.items()
+            if (kept := {s: why for s, why in by_suite.items()
+                         if not (name in policies and s in suites)
+                         and not has_checkpoint(name, s)})}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--policies", default="tiny-ar,tiny-oft,tiny-flow")
@@ -79,9 +101,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     policies, suites = args.policies.split(","), args.suites.split(",")
     rows = kept_rows(policies, suites) if args.update else {}
+    missing = kept_missing(policies, suites) if args.update else {}
     now = {"commit": git_output("rev-parse", "HEAD"),
            "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
-    missing: dict[str, dict[str, str]] = {}
     for name in policies:
         for suite in suites:
             try:
