@@ -145,21 +145,24 @@ def test_ar_decoding_matches_teacher_forcing():
     assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
 
 
+@pytest.mark.parametrize("kind", ["ar", "oft"])
 @pytest.mark.parametrize("prefix_lm", [True, False])
-def test_ar_visual_tokens_read_the_instruction_only_under_the_prefix_lm_mask(prefix_lm):
+def test_visual_tokens_read_the_instruction_only_under_the_prefix_lm_mask(kind, prefix_lm):
     torch.manual_seed(0)
-    cfg = TinyConfig.defaults("ar", VOCAB)
-    assert cfg.prefix_lm  # new tiny-ar checkpoints; older configs load without the field
+    cfg = TinyConfig.defaults(kind, VOCAB)
+    assert cfg.prefix_lm  # new checkpoints; older configs load without the field
     cfg.prefix_lm = prefix_lm
-    policy = TinyPolicy(TinyVLA(cfg), "tiny-ar")
+    policy = TinyPolicy(TinyVLA(cfg), f"tiny-{kind}")
     obs, images, text, proprio, actions = batch(policy, b=1)
     seen = []
     policy.model.blocks[0].register_forward_hook(lambda m, i, o: seen.append(o[0].detach()))
     p_n = policy.normalise_proprio(proprio)
     for words in (VOCAB[4:7], VOCAB[7:10]):
         ids, mask = policy.tokenizer.encode([" ".join(words)])
-        policy.model(images, ids, mask, p_n, actions_n=actions, attention=False)
-    vis = slice(1, 1 + policy.model.n_vis)
+        policy.model(images, ids, mask, p_n, actions_n=actions if kind == "ar" else None,
+                     attention=False)
+    first = 1 if kind == "ar" else 0  # after ar's BOS
+    vis = slice(first, first + policy.model.n_vis)
     assert torch.equal(seen[0][:, vis], seen[1][:, vis]) != prefix_lm
 
 
@@ -167,6 +170,7 @@ def test_checkpoints_from_before_the_prefix_lm_keep_the_causal_mask():
     from vlarmor.policies import load_policy
 
     assert load_policy("tiny-ar", suite="object").cfg.prefix_lm is False
+    assert load_policy("tiny-oft", suite="object").cfg.prefix_lm is False
 
 
 def test_unknown_words_are_handled():

@@ -29,8 +29,8 @@ class TinyConfig:
     bins: int = 256
     embed_dim: int = 64
     flow_steps: int = 5
-    # ar: the prefix [BOS, vision, words] attends bidirectionally (a prefix LM), so that the
-    # visual tokens read the instruction; False is OpenVLA's causal mask over everything
+    # ar and oft: the prefix ([BOS,] vision, words) attends bidirectionally (a prefix LM), so
+    # that the visual tokens read the instruction; False is OpenVLA's causal mask
     prefix_lm: bool = False
     action_q01: list[float] = field(default_factory=lambda: [-1.0] * 4)
     action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
@@ -59,6 +59,7 @@ class TinyConfig:
     def defaults(cls, kind: str, vocab: list[str]) -> TinyConfig:
         """The shipped architectures: all three see both cameras and the proprio state (at 64
         pixels the agentview alone cannot place the fingers within a grasp's tolerance); ar
-        predicts one action, oft and flow chunks of 4."""
+        predicts one action, oft and flow chunks of 4; ar and oft read under the prefix-LM
+        mask (flow's prefix is bidirectional already)."""
         return cls(kind, vocab, cameras=("agentview", "wrist"), chunk=1 if kind == "ar" else 4,
-                   prefix_lm=kind == "ar")
+                   prefix_lm=kind in ("ar", "oft"))

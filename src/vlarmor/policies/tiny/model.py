@@ -7,9 +7,10 @@ attention probabilities are returned per layer and head, and one of three action
            to each other both ways, so the visual tokens read the instruction.
            Unlike OpenVLA it reads the proprio state: at 64 pixels the gripper's height over an
            object is below a pixel in the agentview image.
-- ``oft``  (OpenVLA-OFT-like): [vision, words, proprio, q_1 .. q_K]; the prefix is causal, the K
-           empty action queries attend to everything and to each other (parallel decoding);
-           an L1-trained regression head reads them, a chunk of K actions at once.
+- ``oft``  (OpenVLA-OFT-like): [vision, words, proprio, q_1 .. q_K]; the prefix is causal (with
+           ``prefix_lm``, vision and words attend to each other both ways), the K empty
+           action queries attend to everything and to each other (parallel decoding); an
+           L1-trained regression head reads them, a chunk of K actions at once.
 - ``flow`` (pi0-like): a bidirectional prefix [vision, words]; an action expert over
            [proprio, K noisy actions] whose layers attend to the prefix keys and values of the
            same backbone layer and to each other; trained by flow matching, integrated with a
@@ -194,8 +195,11 @@ class TinyVLA(nn.Module):
         return emb, self.text_embed(pooled)
 
     def _prefix_len(self) -> int:
-        """ar: the positions attended bidirectionally, BOS, vision and words (prefix_lm)."""
-        return 1 + self.n_vis + self.cfg.max_words if self.cfg.prefix_lm else 0
+        """The positions attended bidirectionally under ``prefix_lm``: (ar's BOS,) vision
+        and words."""
+        if not self.cfg.prefix_lm:
+            return 0
+        return (self.cfg.kind == "ar") + self.n_vis + self.cfg.max_words
 
     def bins_of(self, actions_n: torch.Tensor) -> torch.Tensor:
         """Normalised actions in [-1, 1] -> bin ids [.., A]."""
@@ -249,7 +253,7 @@ class TinyVLA(nn.Module):
             x = torch.cat([vis, words, prop, self.queries.expand(b, -1, -1)], 1)
             key_ok += [torch.ones(b, 1 + cfg.chunk, dtype=torch.bool, device=dev)]
             n = x.shape[1]
-            bias = _causal(n, dev)
+            bias = _causal(n, dev, self._prefix_len())
             bias[n - cfg.chunk:, :] = 0.0  # action queries see everything, each other included
             vis_slice = slice(0, n_vis)
             txt_slice = slice(n_vis, n_vis + n_w)
