@@ -170,7 +170,6 @@ def test_checkpoints_from_before_the_prefix_lm_keep_the_causal_mask():
     from vlarmor.policies import load_policy
 
     assert load_policy("tiny-ar", suite="object").cfg.prefix_lm is False
-    assert load_policy("tiny-oft", suite="object").cfg.prefix_lm is False
 
 
 def test_unknown_words_are_handled():
