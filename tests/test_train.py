@@ -156,6 +156,27 @@ def test_fine_tuning_starts_from_a_checkpoint_and_keeps_its_vocabulary(demos, tm
         train(TrainConfig("tiny-ar", [str(other)], str(tmp_path / "o"), steps=1, init=str(first)))
 
 
+@pytest.mark.parametrize("kind", ["oft", "flow"])
+def test_a_tiny_ar_starts_another_kind_with_its_shared_parts(kind, demos, tmp_path):
+    first = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "ar"), steps=2, batch_size=8))
+    other = train(TrainConfig(f"tiny-{kind}", [demos], str(tmp_path / kind), steps=0,
+                              batch_size=8, init=str(first)))
+    ar, new = load_policy(f"tiny-ar:{first}").model, load_policy(f"tiny-{kind}:{other}").model
+    assert new.cfg.kind == kind and new.cfg.chunk == 4 and new.cfg.vocab == ar.cfg.vocab
+    assert new.cfg.prefix_lm == ar.cfg.prefix_lm
+    a, b = ar.state_dict(), new.state_dict()
+    for name in ("visual.patch.0.weight", "visual.pos", "projector.0.weight", "words.weight",
+                 "blocks.3.mlp.2.weight"):
+        assert torch.equal(a[name], b[name])
+    # ar's [BOS, vision, words, proprio, ...] -> [vision, words, (proprio,) ...]
+    span = ar.n_vis + ar.cfg.max_words + (kind == "oft")
+    assert torch.equal(b["pos"][:, :span], a["pos"][:, 1 : 1 + span])
+    if kind == "oft":  # the action queries' positions start fresh
+        assert not torch.equal(b["pos"][:, span:], a["pos"][:, 1 + span : 1 + b["pos"].shape[1]])
+    meta = json.loads((other / "config.json").read_text())
+    assert meta["init"]["path"] == str(first)
+
+
 def test_early_share_draws_that_share_of_each_batch_from_the_first_frames(demos, tmp_path,
                                                                           monkeypatch):
     d = train_module.Demos([demos], ("agentview", "wrist"), 1, 64)

@@ -602,7 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init", help="start from this checkpoint directory (fine-tuning), its "
-                                  "vocabulary and statistics kept")
+                                  "vocabulary and statistics kept; one of another tiny kind "
+                                  "gives its shared parts (encoder, backbone, words), as "
+                                  "OpenVLA-OFT starts from OpenVLA")
     p.add_argument("--early-share", type=float, default=0.0,
                    help="share of every batch drawn from the first --early-frames frames of "
                         "each demonstration, where the instruction decides which object to "

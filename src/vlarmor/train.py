@@ -49,7 +49,9 @@ class TrainConfig:
     shift: int = 4
     checkpoint_every: int = 250
     seed: int = 0
-    init: str | None = None  # a checkpoint to start from (fine-tuning, e.g. on DAgger data)
+    # a checkpoint to start from: fine-tuning (e.g. on DAgger data), or, of another tiny kind,
+    # the shared parts only, as OpenVLA-OFT starts from OpenVLA (``from_other_kind``)
+    init: str | None = None
     # a share of every batch drawn from the first ``early_frames`` frames of each demonstration:
     # there the scene alone does not tell which object to go for, the instruction does
     early_frames: int = 5
@@ -199,6 +201,29 @@ def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
     return int(meta["step"])
 
 
+def from_other_kind(start: TinyVLA, kind: str) -> tuple[TinyVLA, list[str]]:
+    """A new ``kind`` model with ``start``'s architecture, vocabulary, proprio statistics and
+    mask, and every parameter of ``start`` that it has under the same name and shape (the
+    visual encoder, projector, word embeddings, backbone blocks, proprio projection); the
+    backbone positions of the shared [vision, words, proprio] span are carried over to where
+    that span sits in the new layout. The action head, queries or expert start fresh, and so
+    do the action statistics (the caller sets them from its data). Returns the model and the
+    names of the parameters carried over."""
+    cfg = TinyConfig(**{**start.cfg.to_dict(), "kind": kind,
+                        "chunk": TinyConfig.defaults(kind, start.cfg.vocab).chunk})
+    model = TinyVLA(cfg)
+    src, dst = start.state_dict(), model.state_dict()
+    carried = [n for n, t in dst.items() if n != "pos" and n in src and src[n].shape == t.shape]
+    with torch.no_grad():
+        for n in carried:
+            dst[n].copy_(src[n])
+        span = start.n_vis + cfg.max_words + (kind != "flow" and start.cfg.kind != "flow")
+        first = {"ar": 1, "oft": 0, "flow": 0}
+        model.pos[:, first[kind]: first[kind] + span] = start.pos[
+            :, first[start.cfg.kind]: first[start.cfg.kind] + span]
+    return model, carried + ["pos (the shared span)"]
+
+
 def train(cfg: TrainConfig) -> Path:
     kind = cfg.policy.removeprefix("tiny-")
     if cfg.policy not in ("tiny-ar", "tiny-oft", "tiny-flow"):
@@ -209,11 +234,13 @@ def train(cfg: TrainConfig) -> Path:
                            f"(got {cfg.early_share:g}, {cfg.early_frames})")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
-    start, start_meta = load_checkpoint(Path(cfg.init), kind) if cfg.init else (None, {})
+    start, start_meta = load_checkpoint(Path(cfg.init)) if cfg.init else (None, {})
+    other_kind = start is not None and start.cfg.kind != kind
     probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
                                                                    "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
-    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk, probe_cfg.image_size)
+    chunk = TinyConfig.defaults(kind, []).chunk if other_kind else probe_cfg.chunk
+    demos = Demos(cfg.data, probe_cfg.cameras, chunk, probe_cfg.image_size)
     for cam, frames in demos.images.items():
         if tuple(frames.shape[1:3]) != (probe_cfg.image_size,) * 2:
             raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
@@ -229,7 +256,15 @@ def train(cfg: TrainConfig) -> Path:
                 demos.proprio.shape[1] < start.cfg.proprio_dim):
             raise VlarmorError(f"{cfg.init} does not fit {', '.join(cfg.data)}: "
                                f"{'words ' + ', '.join(sorted(new)) if new else 'the shapes'}")
-        model, model_cfg = start, start.cfg
+        if other_kind:
+            model, carried = from_other_kind(start, kind)
+            model.cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
+            model.cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
+            print(f"[train] tiny-{kind} from tiny-{start.cfg.kind} {cfg.init}: "
+                  f"{len(carried)} parameters carried over, the rest fresh", file=sys.stderr)
+        else:
+            model = start
+        model_cfg = model.cfg
     else:
         model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
         model_cfg.action_dim = acts.shape[1]
@@ -289,7 +324,8 @@ def train(cfg: TrainConfig) -> Path:
             _save_state(state_path, model, opt, step, gen)
     model.eval()
     minutes = (time.time() - t0) / 60
-    # a fine-tuned checkpoint's training time includes its starting checkpoint's
+    # a fine-tuned checkpoint's training time includes its starting checkpoint's (of either
+    # kind: the start's training is part of what this one cost)
     before = start_meta.get("training", {})
     total = minutes + before.get("minutes_total", before.get("minutes_this_run", 0.0))
     save_checkpoint(model, out, {"training": {**run_info, "minutes_this_run": round(minutes, 2),
