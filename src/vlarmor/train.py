@@ -236,11 +236,15 @@ def train(cfg: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     start, start_meta = load_checkpoint(Path(cfg.init)) if cfg.init else (None, {})
     other_kind = start is not None and start.cfg.kind != kind
+    if other_kind:
+        source = start.cfg.kind
+        start, carried = from_other_kind(start, kind)
+        print(f"[train] tiny-{kind} from tiny-{source} {cfg.init}: {len(carried)} parameters "
+              "carried over, the rest fresh", file=sys.stderr)
     probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
                                                                    "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
-    chunk = TinyConfig.defaults(kind, []).chunk if other_kind else probe_cfg.chunk
-    demos = Demos(cfg.data, probe_cfg.cameras, chunk, probe_cfg.image_size)
+    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk, probe_cfg.image_size)
     for cam, frames in demos.images.items():
         if tuple(frames.shape[1:3]) != (probe_cfg.image_size,) * 2:
             raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
@@ -256,15 +260,10 @@ def train(cfg: TrainConfig) -> Path:
                 demos.proprio.shape[1] < start.cfg.proprio_dim):
             raise VlarmorError(f"{cfg.init} does not fit {', '.join(cfg.data)}: "
                                f"{'words ' + ', '.join(sorted(new)) if new else 'the shapes'}")
-        if other_kind:
-            model, carried = from_other_kind(start, kind)
-            model.cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
-            model.cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
-            print(f"[train] tiny-{kind} from tiny-{start.cfg.kind} {cfg.init}: "
-                  f"{len(carried)} parameters carried over, the rest fresh", file=sys.stderr)
-        else:
-            model = start
-        model_cfg = model.cfg
+        model, model_cfg = start, start.cfg
+        if other_kind:  # its action head is new: the statistics come from this data
+            model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
+            model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
     else:
         model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
         model_cfg.action_dim = acts.shape[1]
