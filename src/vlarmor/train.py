@@ -260,19 +260,17 @@ def train(cfg: TrainConfig) -> Path:
                 demos.proprio.shape[1] < start.cfg.proprio_dim):
             raise VlarmorError(f"{cfg.init} does not fit {', '.join(cfg.data)}: "
                                f"{'words ' + ', '.join(sorted(new)) if new else 'the shapes'}")
-        model, model_cfg = start, start.cfg
-        if other_kind:  # its action head is new: the statistics come from this data
-            model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
-            model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
+        model = start
     else:
         model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
         model_cfg.action_dim = acts.shape[1]
-        model_cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
-        model_cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
         model_cfg.proprio_dim = demos.proprio.shape[1]
         model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
         model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
         model = TinyVLA(model_cfg)
+    if not start or other_kind:  # a new action head: its statistics come from this data
+        model.cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
+        model.cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
     policy = TinyPolicy(model, cfg.policy)
     model.train()
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
@@ -301,7 +299,7 @@ def train(cfg: TrainConfig) -> Path:
             idx[:n_early] = early[torch.randint(0, len(early), (n_early,), generator=gen)]
         batch = {
             "images": {c: augment(demos.images[c][idx].permute(0, 3, 1, 2).float() / 255,
-                                  cfg.shift, gen) for c in model_cfg.cameras},
+                                  cfg.shift, gen) for c in model.cfg.cameras},
             "actions": demos.actions[demos.chunks[idx]],
             "proprio": demos.proprio[idx],
             "instructions": [demos.instructions[i] for i in idx.tolist()],
