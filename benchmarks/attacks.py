@@ -25,7 +25,8 @@ started again with the same command, continues with nothing lost or counted twic
                                  [--repeats 7] [--speed-only]
 
 ``--speed-only`` records ``eot_speedup`` and ``attack_minutes`` alone (minutes, where the
-whole benchmark takes CPU-hours).
+whole benchmark takes CPU-hours), in ``attacks_speed.json``, so the full run's ``attacks.json``
+is not overwritten by a partial one.
 """
 
 from __future__ import annotations
@@ -161,7 +162,8 @@ def main() -> None:
     if args.speed_only:
         craft("agsd", suites[0])
         minutes = float((ROOT / "patches" / suites[0] / "agsd.minutes").read_text())
-        record("attacks", {"eot_speedup": round(speedup, 2), "attack_minutes": round(minutes, 3)},
+        record("attacks_speed",
+               {"eot_speedup": round(speedup, 2), "attack_minutes": round(minutes, 3)},
                {"eot_ms": eot_ms, "eot_batch": BATCH, "image_size": SIZE, "area": AREA,
                 "repeats": args.repeats, "threads": torch.get_num_threads(),
                 "attack": {"method": "agsd", "policy": "tiny-ar", "suite": suites[0]},
