@@ -69,6 +69,71 @@ def test_demos_record_where_the_moved_object_is(demos):
 
 
 
+def test_demos_record_where_the_expert_heads(demos):
+    from vlarmor.envs.tabletop import suite_tasks
+
+    tasks = suite_tasks("goal")
+    with h5py.File(demos) as f:
+        for g in f["data"].values():
+            slot = tasks[g.attrs["task_id"]].goals[0][1]
+            states, heading = g["states"][:], g["heading_pos"][:]
+            grip_closed = g["expert_actions"][:, 3] > 0
+            # first the object to grasp, where it stands
+            assert np.allclose(heading[0], states[0, 4 * slot : 4 * slot + 3])
+            # then, from the grasp on, the spot it ends up on: fixed while carrying, and
+            # where the object lies at the end (within the release's drop)
+            carry = np.nonzero(grip_closed)[0]
+            carry = carry[carry > carry[0] + 2]
+            assert np.allclose(heading[carry], heading[carry[0]])
+            end = states[-1, 4 * slot : 4 * slot + 2]
+            assert np.abs(heading[carry[0], :2] - end).max() < 0.03
+            assert np.abs(heading[0, :2] - heading[carry[0], :2]).max() > 0.03
+
+
+@pytest.mark.parametrize("policy", ["tiny-ar", "tiny-oft"])
+def test_the_heading_head_learns_where_the_expert_heads(policy, demos, tmp_path):
+    cfg = dict(policy=policy, data=[demos], batch_size=16, lr=3e-3, warmup=1)
+    first = train(TrainConfig(out=str(tmp_path / "one"), steps=1, heading_weight=1.0, **cfg))
+    later = train(TrainConfig(out=str(tmp_path / "many"), steps=40, heading_weight=1.0, **cfg))
+    d = train_module.Demos([demos], ("agentview", "wrist"), 4, 64)
+    idx = torch.arange(0, len(d), 7)
+    errors = []
+    for out in (first, later):
+        p = load_policy(f"{policy}:{out}")
+        assert p.cfg.heading_head and p.model.heading.weight.shape == (3, p.cfg.width)
+        with torch.no_grad():
+            images = {c: d.images[c][idx].permute(0, 3, 1, 2).float() / 255 for c in p.cameras}
+            o = p.probe(images, [d.instructions[i] for i in idx.tolist()], d.proprio[idx])
+            where = p.model.heading(o.query_states[:, 0]) * train_module.HEADING_SCALE
+        errors.append((where - d.heading_pos[idx]).abs().mean().item())
+    assert errors[1] < 0.5 * errors[0]
+
+
+def test_the_heading_head_is_added_to_a_start_without_one_and_refused_where_it_cannot_be(
+        demos, tmp_path):
+    plain = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "plain"), steps=1,
+                              batch_size=8))
+    assert not load_policy(f"tiny-ar:{plain}").cfg.heading_head
+    tuned = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "tuned"), steps=1,
+                              batch_size=8, init=str(plain), heading_weight=1.0))
+    assert load_policy(f"tiny-ar:{tuned}").cfg.heading_head
+    # a tiny-flow from it drops the head: its backbone has no action queries
+    flow = train(TrainConfig("tiny-flow", [demos], str(tmp_path / "flow"), steps=0,
+                             batch_size=8, init=str(tuned)))
+    assert not load_policy(f"tiny-flow:{flow}").cfg.heading_head
+    with pytest.raises(VlarmorError, match="0 for tiny-flow"):
+        train(TrainConfig("tiny-flow", [demos], str(tmp_path / "f"), steps=1,
+                          heading_weight=1.0))
+    old = tmp_path / "old.hdf5"
+    with h5py.File(demos) as src, h5py.File(old, "w") as dst:
+        src.copy("data", dst)
+        for g in dst["data"].values():
+            del g["heading_pos"]
+    with pytest.raises(VlarmorError, match="record heading_pos"):
+        train(TrainConfig("tiny-ar", [str(old)], str(tmp_path / "o"), steps=1,
+                          heading_weight=1.0))
+
+
 def test_relabelled_demonstrations_name_the_scene_they_start_from(tmp_path):
     from vlarmor.envs.tabletop import suite_tasks
     from vlarmor.envs.tabletop.tasks import load_init_states
