@@ -102,7 +102,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       init=args.init, early_frames=args.early_frames,
-                      early_share=args.early_share, heading_weight=args.heading_weight)
+                      early_share=args.early_share)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -610,11 +610,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "each demonstration, where the instruction decides which object to "
                         "go for (default 0: uniform over all frames)")
     p.add_argument("--early-frames", type=int, default=5)
-    p.add_argument("--heading-weight", type=float, default=0.0,
-                   help="tiny-ar, tiny-oft: weight of an auxiliary regression, from the first "
-                        "action query, of where the expert is heading (the demonstrations' "
-                        "heading_pos: the object to grasp, then the spot to put it on); "
-                        "default 0: off")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")

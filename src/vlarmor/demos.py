@@ -15,10 +15,7 @@
                               then the gripper's x, y, z and opening
       robot_states [T, 5]     gripper_states ++ ee_pos (LIBERO's order)
       target_pos   [T, 3]     where the object the expert is moving (or about to) is: not in
-                              LIBERO's layout
-      heading_pos  [T, 3]     where the expert is heading (``ScriptedExpert.heading``): the
-                              object to grasp, then the spot to put it on; not in LIBERO's
-                              layout; the trainer's optional auxiliary target (--heading-weight)
+                              LIBERO's layout; the trainer's optional auxiliary target
       obs/agentview_rgb   [T, H, W, 3] uint8
       obs/eye_in_hand_rgb [T, H, W, 3] uint8  (the wrist camera)
       obs/ee_pos [T, 3], obs/gripper_states [T, 2], obs/joint_states [T, 5]
@@ -64,7 +61,6 @@ class Episode:
     labels: list[np.ndarray] = field(default_factory=list)
     states: list[np.ndarray] = field(default_factory=list)
     targets: list[np.ndarray] = field(default_factory=list)
-    headings: list[np.ndarray] = field(default_factory=list)
     success: bool = False
 
 
@@ -164,7 +160,6 @@ def run_expert(
             actions = np.where(take[:, None], driven, actions)
         if record:
             s, moving = env.state(), labeller.moving()
-            heading = labeller.heading(s)
             for e, ep in running.items():
                 ep.frames["agentview_rgb"].append(obs["agentview_rgb"][e])
                 ep.frames["eye_in_hand_rgb"].append(obs["wrist_rgb"][e])
@@ -172,7 +167,6 @@ def run_expert(
                     ep.frames[key].append(obs[key][e])
                 ep.states.append(flat_state(s, e))
                 ep.targets.append(s["obj_pos"][e, moving[e]])
-                ep.headings.append(heading[e])
         for e, ep in running.items():
             ep.actions.append(actions[e])
             ep.labels.append(labels[e])
@@ -223,7 +217,6 @@ def write_hdf5(path: Path, suite: str, episodes: list[Episode], meta: dict,
             g.create_dataset("dones", data=dones)
             g.create_dataset("states", data=np.asarray(ep.states))
             g.create_dataset("target_pos", data=np.asarray(ep.targets))
-            g.create_dataset("heading_pos", data=np.asarray(ep.headings))
             grip = np.asarray(ep.frames["gripper_states"])
             ee = np.asarray(ep.frames["ee_pos"])
             g.create_dataset("robot_states", data=np.concatenate([grip, ee], axis=1))

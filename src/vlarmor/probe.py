@@ -53,8 +53,6 @@ class ProbeOutput:
     actions         [B, T, A] normalised continuous actions for regression/flow policies
     act_attn_logits pre-softmax scores, same layout as act_attn, where the model allows
     txt_mask        [B, Q_txt] which instruction positions are real words (not padding)
-    query_states    [B, Q_act, D] the backbone's output at the action queries, where the
-                    policy has them in its backbone
     """
 
     act_attn: torch.Tensor
@@ -67,7 +65,6 @@ class ProbeOutput:
     actions: torch.Tensor | None = None
     act_attn_logits: torch.Tensor | None = None
     txt_mask: torch.Tensor | None = None
-    query_states: torch.Tensor | None = None
 
 
 @runtime_checkable

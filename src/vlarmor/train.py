@@ -56,11 +56,6 @@ class TrainConfig:
     # there the scene alone does not tell which object to go for, the instruction does
     early_frames: int = 5
     early_share: float = 0.0
-    # tiny-ar and tiny-oft: weight of the auxiliary regression of where the expert is heading
-    # (``heading_pos``: the object to grasp, then the spot to put it on) from the first action
-    # query; it gives every frame a target for *where*, which the action's direction alone
-    # carries only weakly
-    heading_weight: float = 0.0
 
 
 def is_libero(obs: h5py.Group) -> bool:
@@ -96,7 +91,6 @@ class Demos:
                  image_size: int) -> None:
         images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         actions, proprio, instructions, chunk_idx, demo_of, frame = [], [], [], [], [], []
-        headings: list[np.ndarray] = []
         start = 0
         for path in paths:
             if not Path(path).is_file():
@@ -120,8 +114,6 @@ class Demos:
                         images[cam].append(frames_of(g["obs"], OBS_KEY[cam], image_size))
                     actions.append(g[label][:].astype(np.float32))
                     proprio.append(proprio_of(g["obs"]))
-                    if "heading_pos" in g:
-                        headings.append(g["heading_pos"][:].astype(np.float32))
                     instructions += [str(text)] * n
                     demo_of.append(np.full(n, len(demo_of)))
                     t = np.arange(n)
@@ -134,9 +126,6 @@ class Demos:
         self.chunks = torch.from_numpy(np.concatenate(chunk_idx))
         self.demo_of = torch.from_numpy(np.concatenate(demo_of))  # which demonstration
         self.frame_in_demo = torch.from_numpy(np.concatenate(frame))
-        # only where every demonstration records it
-        self.heading_pos = torch.from_numpy(np.concatenate(headings)) if len(headings) == len(
-            actions) else None
         self.instructions = instructions
         unique = sorted(set(instructions))
         self.task_of = torch.tensor([unique.index(t) for t in instructions])
@@ -170,9 +159,6 @@ def flow_times(n: int, gen: torch.Generator) -> torch.Tensor:
     return torch.rand(n, generator=gen) ** (1 / 1.5) * 0.999 + 0.001
 
 
-HEADING_SCALE = 0.1  # metres: the table's positions, about +-0.35, regressed at unit scale
-
-
 def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainConfig):
     model = policy.model
     kind = model.cfg.kind
@@ -200,14 +186,7 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
                     attention=False)
         bc = F.mse_loss(out.actions, noise - a_n)
     con = model.contrastive_loss(out, batch["task"])
-    loss = bc + cfg.contrastive_weight * con
-    parts = {"bc": bc.item(), "contrastive": con.item()}
-    if cfg.heading_weight > 0:
-        where = model.heading(out.query_states[:, 0])
-        heading = F.mse_loss(where, batch["heading"] / HEADING_SCALE)
-        loss = loss + cfg.heading_weight * heading
-        parts["heading"] = heading.item()
-    return loss, parts
+    return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}
 
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
@@ -231,8 +210,7 @@ def from_other_kind(start: TinyVLA, kind: str) -> tuple[TinyVLA, list[str]]:
     do the action statistics (the caller sets them from its data). Returns the model and the
     names of the parameters carried over."""
     cfg = TinyConfig(**{**start.cfg.to_dict(), "kind": kind,
-                        "chunk": TinyConfig.defaults(kind, start.cfg.vocab).chunk,
-                        "heading_head": start.cfg.heading_head and kind != "flow"})
+                        "chunk": TinyConfig.defaults(kind, start.cfg.vocab).chunk})
     model = TinyVLA(cfg)
     src, dst = start.state_dict(), model.state_dict()
     carried = [n for n, t in dst.items() if n != "pos" and n in src and src[n].shape == t.shape]
@@ -254,9 +232,6 @@ def train(cfg: TrainConfig) -> Path:
     if not 0.0 <= cfg.early_share <= 1.0 or cfg.early_frames < 1:
         raise VlarmorError(f"--early-share must lie in [0, 1] and --early-frames be at least 1 "
                            f"(got {cfg.early_share:g}, {cfg.early_frames})")
-    if cfg.heading_weight < 0 or (cfg.heading_weight > 0 and kind == "flow"):
-        raise VlarmorError(f"--heading-weight must be at least 0, and 0 for tiny-flow (it has no "
-                           f"action queries in its backbone; got {cfg.heading_weight:g})")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     start, start_meta = load_checkpoint(Path(cfg.init)) if cfg.init else (None, {})
@@ -275,9 +250,6 @@ def train(cfg: TrainConfig) -> Path:
             raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
                                f"{cfg.policy} sees {probe_cfg.image_size}x"
                                f"{probe_cfg.image_size} (vlarmor data --image-size)")
-    if cfg.heading_weight > 0 and demos.heading_pos is None:
-        raise VlarmorError(f"--heading-weight needs demonstrations that record heading_pos "
-                           f"(vlarmor data writes it); {', '.join(cfg.data)} do not")
     early = torch.nonzero(demos.frame_in_demo < cfg.early_frames).flatten()
     n_early = round(cfg.early_share * cfg.batch_size)
     acts = demos.actions.numpy()
@@ -295,14 +267,10 @@ def train(cfg: TrainConfig) -> Path:
         model_cfg.proprio_dim = demos.proprio.shape[1]
         model_cfg.proprio_mean = demos.proprio.mean(0).tolist()
         model_cfg.proprio_std = demos.proprio.std(0).clamp_min(1e-3).tolist()
-        model_cfg.heading_head = cfg.heading_weight > 0
         model = TinyVLA(model_cfg)
     if not start or other_kind:  # a new action head: its statistics come from this data
         model.cfg.action_q01 = np.quantile(acts, 0.01, axis=0).tolist()
         model.cfg.action_q99 = np.quantile(acts, 0.99, axis=0).tolist()
-    if cfg.heading_weight > 0 and not model.cfg.heading_head:  # a start without the head
-        model.cfg.heading_head = True
-        model.heading = torch.nn.Linear(model.cfg.width, 3)
     policy = TinyPolicy(model, cfg.policy)
     model.train()
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2]
@@ -337,8 +305,6 @@ def train(cfg: TrainConfig) -> Path:
             "instructions": [demos.instructions[i] for i in idx.tolist()],
             "task": demos.task_of[idx],
         }
-        if cfg.heading_weight > 0:
-            batch["heading"] = demos.heading_pos[idx]
         loss, parts = loss_of(policy, batch, gen, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -348,9 +314,8 @@ def train(cfg: TrainConfig) -> Path:
         if step % 50 == 0 or step == cfg.steps:
             rate = (step - first) / (time.time() - t0)
             eta = (cfg.steps - step) / max(rate, 1e-9)
-            heading = f", heading {parts['heading']:.3f}" if "heading" in parts else ""
             print(f"[train] {cfg.policy} step {step}/{cfg.steps} loss {loss.item():.4f} "
-                  f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}{heading}) "
+                  f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _save_state(state_path, model, opt, step, gen)

@@ -100,20 +100,6 @@ class ScriptedExpert:
         return np.array([task.goals[min(g, len(task.goals) - 1)][1]
                          for task, g in zip(self.env.tasks, self.goal, strict=True)])
 
-    def heading(self, s: dict) -> np.ndarray:
-        """[N, 3] where the expert is heading in state ``s`` (after ``act_and_label``): the
-        object of its current goal until it holds it, then the spot it puts it on (x, y and
-        the support's height); the gripper itself once its goals are done."""
-        out = s["grip_pos"].copy()
-        for e, task in enumerate(self.env.tasks):
-            if self.phase[e] == DONE or self.goal[e] >= len(task.goals):
-                continue
-            if self.phase[e] in (LIFT, CARRY, LOWER, RELEASE, RETREAT):
-                out[e] = self.place[e]
-            else:
-                out[e] = s["obj_pos"][e, task.goals[self.goal[e]][1]]
-        return out
-
     def _within_reach(self, s: dict) -> np.ndarray:
         """[N] whether closing fingers, held still, might grasp some object: the physics' grasp
         window (``physics.step``) widened by a centimetre."""
@@ -269,7 +255,6 @@ class StateExpert(ScriptedExpert):
         near = 1.5 * TOLERANCE  # looser than the phase machine's, so that noise does not flip it
         if held == a:
             px, py, top = self._place_target(e, s, pred, a, b)
-            self.place[e] = px, py, top
             offset = obj[2] - grip[2]
             release_z = top + 0.012 - offset
             xy_err = max(abs(px - grip[0]), abs(py - grip[1]))

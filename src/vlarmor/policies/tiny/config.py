@@ -32,9 +32,6 @@ class TinyConfig:
     # ar and oft: the prefix ([BOS,] vision, words) attends bidirectionally (a prefix LM), so
     # that the visual tokens read the instruction; False is OpenVLA's causal mask
     prefix_lm: bool = False
-    # ar and oft: a linear head on the first action query that regresses where the expert is
-    # heading (``heading_pos`` of the demonstrations), trained as an auxiliary target only
-    heading_head: bool = False
     action_q01: list[float] = field(default_factory=lambda: [-1.0] * 4)
     action_q99: list[float] = field(default_factory=lambda: [1.0] * 4)
     proprio_mean: list[float] = field(default_factory=lambda: [0.0] * 4)

@@ -166,11 +166,6 @@ class TinyVLA(nn.Module):
         self.pos = nn.Parameter(torch.randn(1, length, w) * 0.02)
         self.blocks = nn.ModuleList(Block(w, cfg.heads) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(w)
-        if cfg.heading_head:
-            if cfg.kind == "flow":
-                raise ValueError("tiny-flow has no action queries in its backbone for the "
-                                 "heading head")
-            self.heading = nn.Linear(w, 3)
         if cfg.kind == "ar":
             self.head = nn.Linear(w, cfg.action_dim * cfg.bins)
         elif cfg.kind == "oft":
@@ -289,8 +284,6 @@ class TinyVLA(nn.Module):
             patch_features=feats, image_embedding=img_emb, text_embedding=txt_emb,
             vis_grid=self.grid(), txt_mask=word_mask,
         )
-        if cfg.kind != "flow":
-            out.query_states = x[:, q_slice]
         if cfg.kind == "ar":
             logits = self.head(x[:, q_slice]).reshape(b, cfg.action_dim, cfg.action_dim, cfg.bins)
             # position i emits action dimension i
