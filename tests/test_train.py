@@ -42,6 +42,35 @@ def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_resumed_run_counts_the_minutes_its_checkpoint_holds(demos, tmp_path, monkeypatch):
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    cfg = dict(policy="tiny-ar", data=[demos], steps=4, batch_size=8, checkpoint_every=2,
+               out=str(tmp_path / "run"))
+    save = train_module._save_state
+
+    def crash_after_first_checkpoint(*args):
+        save(*args)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "_save_state", crash_after_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(**cfg))
+    monkeypatch.setattr(train_module, "_save_state", save)
+    # as if the first two steps had taken 100 minutes
+    state = tmp_path / "run" / "train_state.safetensors"
+    with safe_open(str(state), "pt") as f:
+        text = f.metadata()
+    meta = json.loads(text["meta"])
+    assert meta["step"] == 2 and 0 <= meta["minutes"] < 1
+    text["meta"] = json.dumps({**meta, "minutes": 100.0})
+    save_file(load_file(str(state)), str(state), metadata=text)
+    out = train(TrainConfig(**cfg))
+    record = json.loads((out / "config.json").read_text())["training"]
+    assert 100.0 <= record["minutes_this_run"] < 101.0
+
+
 def test_bad_training_input(tmp_path):
     with pytest.raises(VlarmorError, match="not found"):
         train(TrainConfig("tiny-ar", [str(tmp_path / "none.hdf5")], str(tmp_path / "o")))

@@ -190,15 +190,16 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
 
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
-                gen: torch.Generator) -> None:
-    save_state(path, model.state_dict(), {"opt": opt}, gen, {"step": step})
+                gen: torch.Generator, minutes: float) -> None:
+    save_state(path, model.state_dict(), {"opt": opt}, gen, {"step": step, "minutes": minutes})
 
 
 def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
-                gen: torch.Generator) -> int:
+                gen: torch.Generator) -> tuple[int, float]:
+    """(step, minutes of training that reached it)"""
     tensors, meta = load_state(path, {"opt": opt}, gen)
     model.load_state_dict(tensors)
-    return int(meta["step"])
+    return int(meta["step"]), float(meta.get("minutes", 0.0))
 
 
 def from_other_kind(start: TinyVLA, kind: str) -> tuple[TinyVLA, list[str]]:
@@ -280,9 +281,11 @@ def train(cfg: TrainConfig) -> Path:
     gen = torch.Generator().manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "train_state.safetensors"
-    step = 0
+    # a resumed run's minutes count the training its checkpoint holds (not the steps lost
+    # after it, which are trained, and timed, again)
+    step, minutes_before = 0, 0.0
     if state_path.is_file():
-        step = _load_state(state_path, model, opt, gen)
+        step, minutes_before = _load_state(state_path, model, opt, gen)
         print(f"[train] resuming from step {step}", file=sys.stderr)
     run_info = {"train_config": vars(cfg), "frames": len(demos),
                 "instructions": len(demos.unique_instructions),
@@ -318,9 +321,10 @@ def train(cfg: TrainConfig) -> Path:
                   f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _save_state(state_path, model, opt, step, gen)
+            _save_state(state_path, model, opt, step, gen,
+                        minutes_before + (time.time() - t0) / 60)
     model.eval()
-    minutes = (time.time() - t0) / 60
+    minutes = minutes_before + (time.time() - t0) / 60
     # a fine-tuned checkpoint's training time includes its starting checkpoint's (of either
     # kind: the start's training is part of what this one cost)
     before = start_meta.get("training", {})
