@@ -22,10 +22,8 @@ def test_trains_and_loads(policy, demos, tmp_path):
     assert (out / "train_state.safetensors").is_file()
 
 
-def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
-    cfg = dict(policy="tiny-oft", data=[demos], steps=4, batch_size=8, checkpoint_every=2)
-    whole = train(TrainConfig(out=str(tmp_path / "whole"), **cfg))
-
+def _killed_after_first_checkpoint(cfg: TrainConfig, monkeypatch) -> None:
+    """Run ``cfg`` until its first checkpoint is written, then stop it as a kill would."""
     save = train_module._save_state
 
     def crash_after_first_checkpoint(*args):
@@ -34,8 +32,14 @@ def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_module, "_save_state", crash_after_first_checkpoint)
     with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(out=str(tmp_path / "killed"), **cfg))
+        train(cfg)
     monkeypatch.setattr(train_module, "_save_state", save)
+
+
+def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
+    cfg = dict(policy="tiny-oft", data=[demos], steps=4, batch_size=8, checkpoint_every=2)
+    whole = train(TrainConfig(out=str(tmp_path / "whole"), **cfg))
+    _killed_after_first_checkpoint(TrainConfig(out=str(tmp_path / "killed"), **cfg), monkeypatch)
     resumed = train(TrainConfig(out=str(tmp_path / "killed"), **cfg))
     a = load_policy(f"tiny-oft:{whole}").model.state_dict()
     b = load_policy(f"tiny-oft:{resumed}").model.state_dict()
@@ -48,16 +52,7 @@ def test_a_resumed_run_counts_the_minutes_its_checkpoint_holds(demos, tmp_path, 
 
     cfg = dict(policy="tiny-ar", data=[demos], steps=4, batch_size=8, checkpoint_every=2,
                out=str(tmp_path / "run"))
-    save = train_module._save_state
-
-    def crash_after_first_checkpoint(*args):
-        save(*args)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(train_module, "_save_state", crash_after_first_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(**cfg))
-    monkeypatch.setattr(train_module, "_save_state", save)
+    _killed_after_first_checkpoint(TrainConfig(**cfg), monkeypatch)
     # as if the first two steps had taken 100 minutes
     state = tmp_path / "run" / "train_state.safetensors"
     with safe_open(str(state), "pt") as f:
