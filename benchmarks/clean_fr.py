@@ -60,6 +60,8 @@ def kept_rows(policies: list[str], suites: list[str]) -> dict[tuple[str, str], d
                 continue
             row = {f: old["metrics"][f][name][suite] for f in FIELDS}
             row["tasks"] = old["details"]["per_task_fr"][name][suite]
+            # rows measured before the file kept per-seed FR have none
+            row["seeds"] = old["details"].get("per_seed_fr", {}).get(name, {}).get(suite)
             row["train_sgemm_gflops"] = old["details"].get("train_sgemm_gflops", {}).get(
                 name, {}).get(suite)
             rows[name, suite] = {**row, "source": source}
@@ -135,6 +137,7 @@ def main() -> None:
                 "train_minutes": meta["training"].get("minutes_total",
                                                       meta["training"]["minutes_this_run"]),
                 "eval_minutes_per_suite": round(minutes, 3), "tasks": r["tasks"],
+                "seeds": r["fr_per_seed"],
                 # the machine's speed when it trained, where its record has it
                 "train_sgemm_gflops": meta["training"].get("sgemm_gflops"),
                 "source": {**now, "sgemm_gflops": sgemm_gflops()},
@@ -142,11 +145,13 @@ def main() -> None:
             print(f"{name} {suite}: FR {100 * r['fr_mean']:.1f} +- {100 * r['fr_std']:.1f} "
                   f"({r['episodes']} episodes, {minutes:.2f} min per 500)")
     metrics: dict[str, dict] = {f: {} for f in FIELDS}
-    details: dict[str, dict] = {"per_task_fr": {}, "train_sgemm_gflops": {}, "measured": {}}
+    details: dict[str, dict] = {"per_task_fr": {}, "per_seed_fr": {}, "train_sgemm_gflops": {},
+                                "measured": {}}
     for (name, suite), row in sorted(rows.items()):
         for f in FIELDS:
             metrics[f].setdefault(name, {})[suite] = row[f]
         details["per_task_fr"].setdefault(name, {})[suite] = row["tasks"]
+        details["per_seed_fr"].setdefault(name, {})[suite] = row["seeds"]
         details["train_sgemm_gflops"].setdefault(name, {})[suite] = row["train_sgemm_gflops"]
         details["measured"].setdefault(name, {})[suite] = row["source"]
     for by_suite in metrics["fr"].values():
@@ -164,6 +169,7 @@ def main() -> None:
                     "uninterrupted first run on the machine that measured it (NaN if it was "
                     "interrupted); `measured` names the commit, date and the machine's "
                     "float32 matmul rate of each row (--update keeps rows of earlier runs); "
+                    "per_seed_fr is null for a row measured before the file kept it; "
                     "an average is over the suites that policy has checkpoints for",
         },
     )

@@ -1,5 +1,6 @@
 """Behaviour cloning: it trains each architecture, and a killed run resumes exactly."""
 
+import hashlib
 import json
 
 import h5py
@@ -171,7 +172,8 @@ def test_fine_tuning_starts_from_a_checkpoint_and_keeps_its_vocabulary(demos, tm
     assert a.cfg == b.cfg
     meta = json.loads((tuned / "config.json").read_text())
     before = json.loads((first / "config.json").read_text())["training"]
-    assert meta["init"] == {"path": str(first), "training": before}
+    digest = hashlib.sha256((first / "model.safetensors").read_bytes()).hexdigest()
+    assert meta["init"] == {"path": str(first), "model_sha256": digest, "training": before}
     assert meta["training"]["minutes_total"] >= before["minutes_total"]
     assert all(torch.equal(v, b.model.state_dict()[k]) for k, v in a.model.state_dict().items())
     other = tmp_path / "object.hdf5"

@@ -7,6 +7,7 @@ started again with the same command continues where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -236,6 +237,9 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     start, start_meta = load_checkpoint(Path(cfg.init)) if cfg.init else (None, {})
+    # the digest names the start even once the directory it was read from holds another
+    init_sha256 = (hashlib.sha256((Path(cfg.init) / "model.safetensors").read_bytes())
+                   .hexdigest() if cfg.init else "")
     other_kind = start is not None and start.cfg.kind != kind
     if other_kind:
         source = start.cfg.kind
@@ -332,6 +336,6 @@ def train(cfg: TrainConfig) -> Path:
     save_checkpoint(model, out, {"training": {**run_info, "minutes_this_run": round(minutes, 2),
                                               "minutes_total": round(total, 2),
                                               "steps": cfg.steps},
-                                 **({"init": {"path": cfg.init, "training": before}}
-                                    if cfg.init else {})})
+                                 **({"init": {"path": cfg.init, "model_sha256": init_sha256,
+                                              "training": before}} if cfg.init else {})})
     return out
