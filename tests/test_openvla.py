@@ -72,7 +72,7 @@ def test_probe_shapes_and_attention_rows(kind, checkpoints):
     assert out.image_embedding.shape == out.text_embedding.shape == (2, 64)
     assert out.vis_grid.num_tokens == n_vis
     if kind == "openvla":
-        assert out.action_logits.shape == (2, 4, 256) and out.actions is None
+        assert out.action_logits.shape == (2, 1, 4, 256) and out.actions is None
     else:
         assert out.actions.shape == (2, 8, 4) and out.action_logits is None
     for attn in (out.act_attn, out.txt_attn):
@@ -132,7 +132,7 @@ def test_openvla_teacher_forcing_emits_the_forced_tokens_logits(checkpoints):
     seq = torch.cat([emb(torch.tensor(ids[0][:1])), vis[0], emb(torch.tensor(ids[0][1:])),
                      emb(tokens[0, :-1])])[None]
     logits = policy.model.language_model(inputs_embeds=seq).logits[0, -4:]
-    torch.testing.assert_close(out.action_logits[0], logits[:, policy.action_token_ids],
+    torch.testing.assert_close(out.action_logits[0, 0], logits[:, policy.action_token_ids],
                                atol=1e-4, rtol=1e-4)
 
 

@@ -17,9 +17,11 @@ VOCAB = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
 KINDS = ["ar", "oft", "flow"]
 
 
-def make_policy(kind: str) -> TinyPolicy:
+def make_policy(kind: str, chunk: int | None = None) -> TinyPolicy:
     torch.manual_seed(0)
-    return TinyPolicy(TinyVLA(TinyConfig.defaults(kind, VOCAB)), f"tiny-{kind}")
+    cfg = TinyConfig.defaults(kind, VOCAB)
+    cfg.chunk = chunk or cfg.chunk
+    return TinyPolicy(TinyVLA(cfg), f"tiny-{kind}")
 
 
 def batch(policy: TinyPolicy, b: int = 3):
@@ -33,9 +35,9 @@ def batch(policy: TinyPolicy, b: int = 3):
     return obs, images, env.instructions, proprio, actions
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_probe_shapes(kind):
-    policy = make_policy(kind)
+@pytest.mark.parametrize(("kind", "chunk"), [(k, None) for k in KINDS] + [("ar", 3)])
+def test_probe_shapes(kind, chunk):
+    policy = make_policy(kind, chunk)
     assert isinstance(policy, Probe)
     _, images, text, proprio, actions = batch(policy)
     out = policy.probe(images, text, proprio, actions)
@@ -44,12 +46,13 @@ def test_probe_shapes(kind):
     assert n_vis == len(cfg.cameras) * cfg.grid**2
     layers, b = cfg.depth, 3
     assert out.act_attn.shape[:2] == (layers, b)
-    assert out.act_attn.shape[3:] == ((cfg.action_dim if kind == "ar" else cfg.chunk), n_vis)
+    queries = cfg.chunk * cfg.action_dim if kind == "ar" else cfg.chunk
+    assert out.act_attn.shape[3:] == (queries, n_vis)
     assert out.txt_attn.shape == (layers, b, cfg.heads, cfg.max_words, n_vis)
     assert out.patch_features.shape == (b, n_vis, cfg.width)
     assert out.image_embedding.shape == out.text_embedding.shape == (b, cfg.embed_dim)
     if kind == "ar":
-        assert out.action_logits.shape == (b, cfg.action_dim, cfg.bins)
+        assert out.action_logits.shape == (b, cfg.chunk, cfg.action_dim, cfg.bins)
     else:
         assert out.actions.shape == (b, cfg.chunk, cfg.action_dim)
     assert out.act_attn_logits.shape == out.act_attn.shape
@@ -120,20 +123,21 @@ def test_gradients_reach_the_image_and_only_the_visual_encoder_trains(kind):
     assert any(p.grad.abs().sum() > 0 for p in policy.visual_encoder.parameters())
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_act_returns_one_action_per_environment(kind):
-    policy = make_policy(kind)
+@pytest.mark.parametrize(("kind", "chunk"), [(k, None) for k in KINDS] + [("ar", 3)])
+def test_act_returns_one_action_per_environment(kind, chunk):
+    policy = make_policy(kind, chunk)
     obs, _, text, _, _ = batch(policy, b=4)
     a = policy.act(obs, text)
     assert a.shape == (4, 4) and np.isfinite(a).all()
-    if kind != "ar":  # the rest of the chunk is queued, then reset
+    if policy.cfg.chunk > 1:  # the rest of the chunk is queued, then reset
         assert len(policy._queues[0]) == policy.cfg.chunk - 1
         policy.reset([0])
         assert 0 not in policy._queues
 
 
-def test_ar_decoding_matches_teacher_forcing():
-    policy = make_policy("ar")
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_ar_decoding_matches_teacher_forcing(chunk):
+    policy = make_policy("ar", chunk)
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -141,7 +145,8 @@ def test_ar_decoding_matches_teacher_forcing():
     ids, mask = policy.tokenizer.encode(text)
     p_n = policy.normalise_proprio(proprio)
     decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask, p_n)
-    out = policy.model(images, ids, mask, p_n, actions_n=decoded[:, None])
+    assert decoded.shape == (3, chunk, 4)
+    out = policy.model(images, ids, mask, p_n, actions_n=decoded)
     assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
 
 

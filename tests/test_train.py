@@ -10,6 +10,7 @@ import torch
 
 from vlarmor import train as train_module
 from vlarmor.demos import collect
+from vlarmor.envs.tabletop import TabletopVecEnv
 from vlarmor.errors import VlarmorError
 from vlarmor.policies import load_policy
 from vlarmor.train import TrainConfig, flow_times, train
@@ -201,6 +202,30 @@ def test_a_tiny_ar_starts_another_kind_with_its_shared_parts(kind, demos, tmp_pa
         assert not torch.equal(b["pos"][:, span:], a["pos"][:, 1 + span : 1 + b["pos"].shape[1]])
     meta = json.loads((other / "config.json").read_text())
     assert meta["init"]["path"] == str(first)
+
+
+def test_a_tiny_ar_given_a_longer_chunk_keeps_its_head_and_first_predicts_its_action(demos,
+                                                                                     tmp_path):
+    first = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "ar"), steps=2, batch_size=8))
+    chunked = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "ar4"), steps=0,
+                                batch_size=8, init=str(first), chunk=4))
+    one, four = load_policy(f"tiny-ar:{first}"), load_policy(f"tiny-ar:{chunked}")
+    assert one.cfg.chunk == 1 and four.cfg.chunk == 4
+    assert four.cfg.action_q01 == one.cfg.action_q01  # the head is kept, and its statistics
+    a, b = one.model.state_dict(), four.model.state_dict()
+    assert all(torch.equal(v, b[k]) for k, v in a.items() if k != "pos")
+    n = a["pos"].shape[1]
+    assert torch.equal(b["pos"][:, :n], a["pos"])
+    env = TabletopVecEnv("goal", num_envs=2)
+    obs, _ = env.reset(seed=0)
+    with torch.no_grad():
+        for p in one.model.parameters():  # away from the near-uniform logits of 2 steps
+            p.add_(torch.randn_like(p) * 0.05)
+    four.model.load_state_dict(train_module.rebuilt(one.model, "ar", 4)[0].state_dict())
+    assert np.array_equal(four.predict(obs, env.instructions)[:, 0],
+                          one.predict(obs, env.instructions)[:, 0])
+    with pytest.raises(VlarmorError, match="--chunk must be at least 1"):
+        train(TrainConfig("tiny-ar", [demos], str(tmp_path / "bad"), steps=0, chunk=0))
 
 
 def test_early_share_draws_that_share_of_each_batch_from_the_first_frames(demos, tmp_path,

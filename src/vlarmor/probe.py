@@ -49,7 +49,8 @@ class ProbeOutput:
     patch_features  [B, N_vis, D]   the visual encoder's token features z^(i)
     image_embedding [B, D'], text_embedding [B, D']  pooled, in one shared space
     vis_grid        maps pixel masks to visual tokens
-    action_logits   [B, A, bins] for token-emitting policies, else None
+    action_logits   [B, T, A, bins] for token-emitting policies (T actions, one per step), else
+                    None
     actions         [B, T, A] normalised continuous actions for regression/flow policies
     act_attn_logits pre-softmax scores, same layout as act_attn, where the model allows
     txt_mask        [B, Q_txt] which instruction positions are real words (not padding)

@@ -51,8 +51,11 @@ class TrainConfig:
     checkpoint_every: int = 250
     seed: int = 0
     # a checkpoint to start from: fine-tuning (e.g. on DAgger data), or, of another tiny kind,
-    # the shared parts only, as OpenVLA-OFT starts from OpenVLA (``from_other_kind``)
+    # the shared parts only, as OpenVLA-OFT starts from OpenVLA (``rebuilt``)
     init: str | None = None
+    # actions per prediction, executed open-loop: by default the start's, or for a new model
+    # (or another kind) the kind's (ar 1, as OpenVLA; oft and flow 4)
+    chunk: int | None = None
     # a share of every batch drawn from the first ``early_frames`` frames of each demonstration:
     # there the scene alone does not tell which object to go for, the instruction does
     early_frames: int = 5
@@ -167,8 +170,8 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     a_n = policy.normalise_actions(batch["actions"])
     p_n = policy.normalise_proprio(batch["proprio"])
     if kind == "ar":
-        out = model(batch["images"], ids, mask, p_n, actions_n=a_n[:, :1], attention=False)
-        target = model.bins_of(a_n[:, 0]).reshape(-1)
+        out = model(batch["images"], ids, mask, p_n, actions_n=a_n, attention=False)
+        target = model.bins_of(a_n).reshape(-1)
         logits = out.action_logits.reshape(-1, model.cfg.bins)
         if cfg.bin_sigma > 0:
             # neighbouring bins share the target mass, so the ordering of bins is learnt early
@@ -203,22 +206,38 @@ def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
     return int(meta["step"]), float(meta.get("minutes", 0.0))
 
 
-def from_other_kind(start: TinyVLA, kind: str) -> tuple[TinyVLA, list[str]]:
-    """A new ``kind`` model with ``start``'s architecture, vocabulary, proprio statistics and
-    mask, and every parameter of ``start`` that it has under the same name and shape (the
-    visual encoder, projector, word embeddings, backbone blocks, proprio projection); the
-    backbone positions of the shared [vision, words, proprio] span are carried over to where
-    that span sits in the new layout. The action head, queries or expert start fresh, and so
-    do the action statistics (the caller sets them from its data). Returns the model and the
+def rebuilt(start: TinyVLA, kind: str, chunk: int | None = None) -> tuple[TinyVLA, list[str]]:
+    """A new ``kind`` model emitting ``chunk`` actions per prediction (by default the kind's
+    own, or for the same kind the start's), with ``start``'s architecture, vocabulary, proprio
+    statistics and mask, and every parameter of ``start`` that it has under the same name and
+    shape (the visual encoder, projector, word embeddings, backbone blocks, proprio
+    projection; for the same kind the action tokens and head too).
+
+    Backbone positions: of another kind, those of the shared [vision, words, proprio] span
+    are carried over to where that span sits in the new layout, and the action head, queries
+    or expert start fresh, as do the action statistics (the caller sets them from its data).
+    A tiny-ar given a longer chunk keeps every position it had, and each new position that
+    emits a token starts as the one that emits the same dimension of the first action, so
+    that it first predicts the next actions as the current one. Returns the model and the
     names of the parameters carried over."""
-    cfg = TinyConfig(**{**start.cfg.to_dict(), "kind": kind,
-                        "chunk": TinyConfig.defaults(kind, start.cfg.vocab).chunk})
+    same = kind == start.cfg.kind
+    if chunk is None:
+        chunk = start.cfg.chunk if same else TinyConfig.defaults(kind, start.cfg.vocab).chunk
+    cfg = TinyConfig(**{**start.cfg.to_dict(), "kind": kind, "chunk": chunk})
     model = TinyVLA(cfg)
     src, dst = start.state_dict(), model.state_dict()
     carried = [n for n, t in dst.items() if n != "pos" and n in src and src[n].shape == t.shape]
     with torch.no_grad():
         for n in carried:
             dst[n].copy_(src[n])
+        if same:
+            n = min(start.pos.shape[1], model.pos.shape[1])
+            model.pos[:, :n] = start.pos[:, :n]
+            if kind == "ar":  # position first_emit + i emits dimension i mod A
+                first_emit = 1 + model.n_vis + cfg.max_words + 1
+                for p in range(n, model.pos.shape[1]):
+                    model.pos[:, p] = start.pos[:, first_emit + (p - first_emit) % cfg.action_dim]
+            return model, carried + ["pos"]
         span = start.n_vis + cfg.max_words + (kind != "flow" and start.cfg.kind != "flow")
         first = {"ar": 1, "oft": 0, "flow": 0}
         model.pos[:, first[kind]: first[kind] + span] = start.pos[
@@ -240,16 +259,19 @@ def train(cfg: TrainConfig) -> Path:
     # the digest names the start even once the directory it was read from holds another
     init_sha256 = (hashlib.sha256((Path(cfg.init) / "model.safetensors").read_bytes())
                    .hexdigest() if cfg.init else "")
+    if cfg.chunk is not None and cfg.chunk < 1:
+        raise VlarmorError(f"--chunk must be at least 1 (got {cfg.chunk})")
     other_kind = start is not None and start.cfg.kind != kind
-    if other_kind:
-        source = start.cfg.kind
-        start, carried = from_other_kind(start, kind)
-        print(f"[train] tiny-{kind} from tiny-{source} {cfg.init}: {len(carried)} parameters "
-              "carried over, the rest fresh", file=sys.stderr)
+    if other_kind or (start is not None and cfg.chunk not in (None, start.cfg.chunk)):
+        source = f"tiny-{start.cfg.kind} (chunk {start.cfg.chunk})"
+        start, carried = rebuilt(start, kind, cfg.chunk)
+        print(f"[train] tiny-{kind} (chunk {start.cfg.chunk}) from {source} {cfg.init}: "
+              f"{len(carried)} parameters carried over, the rest fresh", file=sys.stderr)
     probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
                                                                    "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
-    demos = Demos(cfg.data, probe_cfg.cameras, probe_cfg.chunk, probe_cfg.image_size)
+    chunk = probe_cfg.chunk if start else cfg.chunk or probe_cfg.chunk
+    demos = Demos(cfg.data, probe_cfg.cameras, chunk, probe_cfg.image_size)
     for cam, frames in demos.images.items():
         if tuple(frames.shape[1:3]) != (probe_cfg.image_size,) * 2:
             raise VlarmorError(f"the {cam} frames are {frames.shape[1]}x{frames.shape[2]}; "
@@ -268,6 +290,7 @@ def train(cfg: TrainConfig) -> Path:
         model = start
     else:
         model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
+        model_cfg.chunk = cfg.chunk or model_cfg.chunk
         model_cfg.action_dim = acts.shape[1]
         model_cfg.proprio_dim = demos.proprio.shape[1]
         model_cfg.proprio_mean = demos.proprio.mean(0).tolist()

@@ -132,7 +132,7 @@ def objective_terms(names, clean: ProbeOutput | None, adv: ProbeOutput, gt_n: to
                                             adv.text_embedding)
         elif name in ("uada", "upa"):
             gt = gt_n[:, 0]
-            logits = adv.action_logits
+            logits = None if adv.action_logits is None else adv.action_logits[:, 0]
             pred = expected_actions(logits) if logits is not None else adv.actions[:, 0]
             if name == "upa":
                 terms[name] = upa_loss(pred[:, :3], gt[:, :3])

@@ -523,7 +523,8 @@ class OpenVLAPolicy(ChunkedActing):
             act_attn=layers(record.probs["act"]), txt_attn=layers(record.probs["txt"]),
             act_attn_logits=layers(record.logits["act"]), txt_mask=txt_mask.to(self.device),
             patch_features=features.float(), image_embedding=vis.float().mean(1),
-            text_embedding=text_emb.float(), vis_grid=grid, action_logits=logits,
+            text_embedding=text_emb.float(), vis_grid=grid,
+            action_logits=None if logits is None else logits[:, None],
             actions=out_actions)
 
     def attention_mask(self, lengths: torch.Tensor, t_max: int, causal: bool) -> torch.Tensor:

@@ -1,8 +1,11 @@
 """The tiny VLA family: a small ViT, a word-level text embedding, a transformer backbone whose
 attention probabilities are returned per layer and head, and one of three action heads.
 
-- ``ar``   (OpenVLA-like): [BOS, vision, words, proprio, ACT, a_0 .. a_{A-2}] under a causal
-           mask; the positions ACT, a_0 .. a_{A-2} emit the A action tokens (256 bins each).
+- ``ar``   (OpenVLA-like): [BOS, vision, words, proprio, ACT, a_0 .. a_{KA-2}] under a causal
+           mask; the positions ACT, a_0 .. a_{KA-2} emit the K x A action tokens (256 bins
+           each), step by step and within a step dimension by dimension. OpenVLA emits one
+           action (K = 1); with K > 1 the tokens of a chunk are emitted one after another, as
+           pi0-FAST's are, and the chunk is executed open-loop.
            With ``prefix_lm`` (the default for new checkpoints) BOS, vision and words attend
            to each other both ways, so the visual tokens read the instruction.
            Unlike OpenVLA it reads the proprio state: at 64 pixels the gripper's height over an
@@ -156,8 +159,9 @@ class TinyVLA(nn.Module):
         if cfg.kind != "flow":
             self.proprio = nn.Linear(cfg.proprio_dim, w)
         if cfg.kind == "ar":
+            # one token per (dimension, bin), shared by the steps of a chunk
             self.action_tokens = nn.Embedding(cfg.action_dim * cfg.bins, w)
-            length = 1 + self.n_vis + cfg.max_words + 1 + cfg.action_dim
+            length = 1 + self.n_vis + cfg.max_words + 1 + cfg.chunk * cfg.action_dim
         elif cfg.kind == "oft":
             self.queries = nn.Parameter(torch.zeros(1, cfg.chunk, w))  # empty action embeddings
             length = self.n_vis + cfg.max_words + 1 + cfg.chunk
@@ -236,18 +240,18 @@ class TinyVLA(nn.Module):
         if cfg.kind == "ar":
             bos = self.words.weight[2].expand(b, 1, -1)
             act = self.words.weight[3].expand(b, 1, -1)
+            n_tok = cfg.chunk * cfg.action_dim
             if actions_n is None:
-                actions_n = torch.zeros(b, 1, cfg.action_dim, device=dev)
-            offsets = torch.arange(cfg.action_dim - 1, device=dev) * cfg.bins
-            prev = self.action_tokens(self.bins_of(actions_n[:, 0, :-1]) + offsets)
+                actions_n = torch.zeros(b, cfg.chunk, cfg.action_dim, device=dev)
+            prev = self.action_tokens(self._token_ids(actions_n[:, : cfg.chunk])[:, :-1])
             prop = self.proprio(proprio_n).unsqueeze(1)
             x = torch.cat([bos, vis, words, prop, act, prev], 1)
             key_ok = [torch.ones(b, 1, dtype=torch.bool, device=dev), *key_ok,
-                      torch.ones(b, 1 + cfg.action_dim, dtype=torch.bool, device=dev)]
+                      torch.ones(b, 1 + n_tok, dtype=torch.bool, device=dev)]
             bias = _causal(x.shape[1], dev, self._prefix_len())
             vis_slice = slice(1, 1 + n_vis)
             txt_slice = slice(1 + n_vis, 1 + n_vis + n_w)
-            q_slice = slice(x.shape[1] - cfg.action_dim, x.shape[1])
+            q_slice = slice(x.shape[1] - n_tok, x.shape[1])
         elif cfg.kind == "oft":
             prop = self.proprio(proprio_n).unsqueeze(1)
             x = torch.cat([vis, words, prop, self.queries.expand(b, -1, -1)], 1)
@@ -285,9 +289,12 @@ class TinyVLA(nn.Module):
             vis_grid=self.grid(), txt_mask=word_mask,
         )
         if cfg.kind == "ar":
-            logits = self.head(x[:, q_slice]).reshape(b, cfg.action_dim, cfg.action_dim, cfg.bins)
-            # position i emits action dimension i
-            out.action_logits = logits.diagonal(dim1=1, dim2=2).permute(0, 2, 1)
+            n_tok = cfg.chunk * cfg.action_dim
+            logits = self.head(x[:, q_slice]).reshape(b, n_tok, cfg.action_dim, cfg.bins)
+            # position i emits action dimension i mod A of step i // A
+            dims = (torch.arange(n_tok, device=dev) % cfg.action_dim)[None, :, None, None]
+            out.action_logits = logits.gather(2, dims.expand(b, -1, 1, cfg.bins)).reshape(
+                b, cfg.chunk, cfg.action_dim, cfg.bins)
             out.act_attn, out.act_attn_logits = rows(probs, q_slice), rows(scores, q_slice)
         elif cfg.kind == "oft":
             # a tanh stretched a little past +-1: the many +-1 labels (the gripper, clipped
@@ -319,10 +326,15 @@ class TinyVLA(nn.Module):
                 e_scores, slice(1, None))
         return out
 
+    def _token_ids(self, actions_n: torch.Tensor) -> torch.Tensor:
+        """Normalised actions [B, K, A] -> action-token ids [B, K x A], step-major."""
+        offsets = torch.arange(self.cfg.action_dim, device=actions_n.device) * self.cfg.bins
+        return (self.bins_of(actions_n) + offsets).flatten(1)
+
     @torch.no_grad()
     def decode_ar(self, images: dict[str, torch.Tensor], ids: torch.Tensor,
                   word_mask: torch.Tensor, proprio_n: torch.Tensor) -> torch.Tensor:
-        """Greedy autoregressive decoding with a key/value cache: normalised actions [B, A]
+        """Greedy autoregressive decoding with a key/value cache: normalised actions [B, K, A]
         (bin centres). The same computation as ``forward`` with teacher forcing."""
         cfg = self.cfg
         feats, _ = self.visual(images)
@@ -345,19 +357,21 @@ class TinyVLA(nn.Module):
             cache.append(kv)
         bins = []
         last = self.norm(h[:, -1:])
-        for i in range(cfg.action_dim):
-            logits = self.head(last)[:, 0].reshape(b, cfg.action_dim, cfg.bins)[:, i]
+        n_tok = cfg.chunk * cfg.action_dim
+        for i in range(n_tok):
+            dim = i % cfg.action_dim
+            logits = self.head(last)[:, 0].reshape(b, cfg.action_dim, cfg.bins)[:, dim]
             bins.append(logits.argmax(-1))
-            if i == cfg.action_dim - 1:
+            if i == n_tok - 1:
                 break
-            tok = self.action_tokens(bins[-1] + i * cfg.bins)[:, None] + self.pos[:, n + i]
+            tok = self.action_tokens(bins[-1] + dim * cfg.bins)[:, None] + self.pos[:, n + i]
             pad = torch.cat([pad, torch.zeros(b, 1, 1, 1, device=dev)], -1)
             h = tok
             for layer, block in enumerate(self.blocks):
                 h, _, _, _, kv = block(h, pad, extra_kv=cache[layer], need_probs=False)
                 cache[layer] = kv
             last = self.norm(h)
-        return self.centres(torch.stack(bins, 1))
+        return self.centres(torch.stack(bins, 1)).reshape(b, cfg.chunk, cfg.action_dim)
 
     def _prefix_kv(self, layer: int, h: torch.Tensor):
         b, n, _ = h.shape

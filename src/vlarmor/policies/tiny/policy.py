@@ -111,7 +111,7 @@ class TinyPolicy(ChunkedActing):
 
     @torch.inference_mode()
     def predict(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
-        """Actions [B, K, A] in environment units (K = 1 for ``ar``)."""
+        """Actions [B, K, A] in environment units."""
         images = self.images_from_obs(obs)
         proprio = torch.from_numpy(np.asarray(obs["joint_states"], np.float32))
         if self.cfg.kind != "ar":
@@ -119,7 +119,7 @@ class TinyPolicy(ChunkedActing):
             return self.unnormalise_actions(actions_n).numpy()
         ids, mask = self.tokenizer.encode(instructions)
         actions_n = self.model.decode_ar(images, ids, mask, self.normalise_proprio(proprio))
-        return self.unnormalise_actions(actions_n)[:, None].numpy()
+        return self.unnormalise_actions(actions_n).numpy()
 
 
 # ---------------------------------------------------------------------- checkpoints
