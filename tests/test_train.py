@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -46,6 +47,30 @@ def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
     a = load_policy(f"tiny-oft:{whole}").model.state_dict()
     b = load_policy(f"tiny-oft:{resumed}").model.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_run_resumes_only_from_the_start_it_began_with(demos, tmp_path, monkeypatch):
+    first = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "a"), steps=1, batch_size=8))
+    other = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "b"), steps=1, batch_size=8,
+                              seed=1))
+    start = tmp_path / "start"
+    shutil.copytree(first, start)
+    cfg = dict(policy="tiny-ar", data=[demos], steps=4, batch_size=8, checkpoint_every=2,
+               out=str(tmp_path / "run"), init=str(start))
+    _killed_after_first_checkpoint(TrainConfig(**cfg), monkeypatch)
+    for name in ("model.safetensors", "config.json"):  # the start's directory now holds another
+        shutil.copy(other / name, start / name)
+    with pytest.raises(VlarmorError, match="began from --init a model.safetensors of sha256 "
+                       f"{_sha256(first)[:12]}.*now given .*{_sha256(other)[:12]}"):
+        train(TrainConfig(**cfg))
+    for name in ("model.safetensors", "config.json"):
+        shutil.copy(first / name, start / name)
+    out = train(TrainConfig(**cfg))
+    assert json.loads((out / "config.json").read_text())["init"]["model_sha256"] == _sha256(first)
+
+
+def _sha256(checkpoint) -> str:
+    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()
 
 
 def test_a_resumed_run_counts_the_minutes_its_checkpoint_holds(demos, tmp_path, monkeypatch):

@@ -30,6 +30,12 @@ def save_state(path: Path, tensors: dict[str, torch.Tensor],
     os.replace(tmp, path)
 
 
+def state_meta(path: Path) -> dict:
+    """The JSON metadata of a saved state, without reading its tensors."""
+    with safe_open(str(path), "pt") as f:
+        return json.loads(f.metadata()["meta"])
+
+
 def load_state(path: Path, optimisers: dict[str, torch.optim.Optimizer],
                gen: torch.Generator) -> tuple[dict[str, torch.Tensor], dict]:
     """Restore the optimisers and the generator in place; return (tensors, metadata)."""

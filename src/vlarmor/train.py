@@ -30,7 +30,7 @@ from vlarmor.policies.tiny import (
 )
 from vlarmor.policies.tiny.tokenizer import build_vocab
 from vlarmor.runinfo import run_record, sgemm_gflops
-from vlarmor.runstate import load_state, save_state
+from vlarmor.runstate import load_state, save_state, state_meta
 
 OBS_KEY = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 
@@ -194,8 +194,9 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
 
 
 def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
-                gen: torch.Generator, minutes: float) -> None:
-    save_state(path, model.state_dict(), {"opt": opt}, gen, {"step": step, "minutes": minutes})
+                gen: torch.Generator, minutes: float, init_sha256: str) -> None:
+    save_state(path, model.state_dict(), {"opt": opt}, gen,
+               {"step": step, "minutes": minutes, "init_sha256": init_sha256})
 
 
 def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
@@ -204,6 +205,22 @@ def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
     tensors, meta = load_state(path, {"opt": opt}, gen)
     model.load_state_dict(tensors)
     return int(meta["step"]), float(meta.get("minutes", 0.0))
+
+
+def _check_same_init(state_path: Path, init_sha256: str, init: str | None) -> None:
+    """A run resumes from the start it began with: its model was built from that checkpoint
+    (configuration, vocabulary, statistics), and its record names that one."""
+    if not state_path.is_file():
+        return
+    # states written before the digest was kept have none to compare
+    began = state_meta(state_path).get("init_sha256")
+    if began is not None and began != init_sha256:
+        def named(digest: str) -> str:
+            return f"a model.safetensors of sha256 {digest[:12]}..." if digest else "none"
+
+        raise VlarmorError(f"{state_path.parent} began from --init {named(began)}, now given "
+                           f"{init or 'no --init'}, {named(init_sha256)}: resume with the "
+                           "start it began with, or train into another --out")
 
 
 def rebuilt(start: TinyVLA, kind: str, chunk: int | None = None) -> tuple[TinyVLA, list[str]]:
@@ -259,6 +276,7 @@ def train(cfg: TrainConfig) -> Path:
     # the digest names the start even once the directory it was read from holds another
     init_sha256 = (hashlib.sha256((Path(cfg.init) / "model.safetensors").read_bytes())
                    .hexdigest() if cfg.init else "")
+    _check_same_init(out / "train_state.safetensors", init_sha256, cfg.init)
     if cfg.chunk is not None and cfg.chunk < 1:
         raise VlarmorError(f"--chunk must be at least 1 (got {cfg.chunk})")
     other_kind = start is not None and start.cfg.kind != kind
@@ -349,7 +367,7 @@ def train(cfg: TrainConfig) -> Path:
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _save_state(state_path, model, opt, step, gen,
-                        minutes_before + (time.time() - t0) / 60)
+                        minutes_before + (time.time() - t0) / 60, init_sha256)
     model.eval()
     minutes = minutes_before + (time.time() - t0) / 60
     # a fine-tuned checkpoint's training time includes its starting checkpoint's (of either
