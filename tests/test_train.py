@@ -249,6 +249,9 @@ def test_a_tiny_ar_given_a_longer_chunk_keeps_its_head_and_first_predicts_its_ac
     four.model.load_state_dict(train_module.rebuilt(one.model, "ar", 4)[0].state_dict())
     assert np.array_equal(four.predict(obs, env.instructions)[:, 0],
                           one.predict(obs, env.instructions)[:, 0])
+    fresh = train(TrainConfig("tiny-ar", [demos], str(tmp_path / "new2"), steps=1, batch_size=8,
+                              chunk=2))
+    assert load_policy(f"tiny-ar:{fresh}").predict(obs, env.instructions).shape == (2, 2, 4)
     with pytest.raises(VlarmorError, match="--chunk must be at least 1"):
         train(TrainConfig("tiny-ar", [demos], str(tmp_path / "bad"), steps=0, chunk=0))
 

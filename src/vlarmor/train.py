@@ -284,7 +284,8 @@ def train(cfg: TrainConfig) -> Path:
         source = f"tiny-{start.cfg.kind} (chunk {start.cfg.chunk})"
         start, carried = rebuilt(start, kind, cfg.chunk)
         print(f"[train] tiny-{kind} (chunk {start.cfg.chunk}) from {source} {cfg.init}: "
-              f"{len(carried)} parameters carried over, the rest fresh", file=sys.stderr)
+              f"{len(carried)} parameters carried over"
+              f"{', the rest fresh' if other_kind else ''}", file=sys.stderr)
     probe_cfg = start.cfg if start else TinyConfig.defaults(kind, ["<pad>", "<unk>", "<bos>",
                                                                    "<act>"])
     print(f"[train] loading {', '.join(cfg.data)}", file=sys.stderr)
