@@ -146,6 +146,9 @@ def test_ar_decoding_matches_teacher_forcing(chunk):
     p_n = policy.normalise_proprio(proprio)
     decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask, p_n)
     assert decoded.shape == (3, chunk, 4)
+    if chunk > 1:
+        with pytest.raises(ValueError, match=f"chunks of {chunk}: teacher forcing needs"):
+            policy.model(images, ids, mask, p_n, actions_n=decoded[:, :1])
     out = policy.model(images, ids, mask, p_n, actions_n=decoded)
     assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
 

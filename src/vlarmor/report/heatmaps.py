@@ -25,9 +25,11 @@ def _attention_map(policy, obs: dict, instruction: str, action: np.ndarray):
     """Agentview attention [rows, cols] (the camera's share of the attention) and the grid."""
     images = policy.images_from_obs(obs)
     proprio = torch.from_numpy(np.asarray(obs["joint_states"], np.float32))
+    # a chunked token-emitting policy is teacher-forced with the executed action throughout
+    # its chunk: the first step's attention rows are exact, the later steps' approximate
+    forced = np.repeat(np.asarray(action, np.float32)[None, None], policy.chunk, axis=1)
     with torch.no_grad():
-        out = policy.probe(images, [instruction], proprio,
-                           torch.from_numpy(np.asarray(action, np.float32))[None, None])
+        out = policy.probe(images, [instruction], proprio, torch.from_numpy(forced))
     grid = out.vis_grid
     a = out.act_attn[-3:].mean(dim=(0, 2, 3))[0]  # [N_vis]
     return a[: grid.tokens_per_camera].reshape(grid.rows, grid.cols).numpy(), grid

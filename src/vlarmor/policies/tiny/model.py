@@ -243,6 +243,9 @@ class TinyVLA(nn.Module):
             n_tok = cfg.chunk * cfg.action_dim
             if actions_n is None:
                 actions_n = torch.zeros(b, cfg.chunk, cfg.action_dim, device=dev)
+            if actions_n.shape[1] < cfg.chunk:
+                raise ValueError(f"tiny-ar emits chunks of {cfg.chunk}: teacher forcing needs "
+                                 f"{cfg.chunk} actions, got {actions_n.shape[1]}")
             prev = self.action_tokens(self._token_ids(actions_n[:, : cfg.chunk])[:, :-1])
             prop = self.proprio(proprio_n).unsqueeze(1)
             x = torch.cat([bos, vis, words, prop, act, prev], 1)
