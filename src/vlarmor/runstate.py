@@ -30,18 +30,21 @@ def save_state(path: Path, tensors: dict[str, torch.Tensor],
     os.replace(tmp, path)
 
 
+def _header(path: Path) -> dict[str, str]:
+    with safe_open(str(path), "pt") as f:
+        return f.metadata()
+
+
 def state_meta(path: Path) -> dict:
     """The JSON metadata of a saved state, without reading its tensors."""
-    with safe_open(str(path), "pt") as f:
-        return json.loads(f.metadata()["meta"])
+    return json.loads(_header(path)["meta"])
 
 
 def load_state(path: Path, optimisers: dict[str, torch.optim.Optimizer],
                gen: torch.Generator) -> tuple[dict[str, torch.Tensor], dict]:
     """Restore the optimisers and the generator in place; return (tensors, metadata)."""
     saved = load_file(str(path))
-    with safe_open(str(path), "pt") as f:
-        text = f.metadata()
+    text = _header(path)
     groups = json.loads(text["param_groups"])
     for name, opt in optimisers.items():
         state: dict = {"state": {}, "param_groups": groups[name]}

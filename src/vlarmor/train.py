@@ -309,7 +309,7 @@ def train(cfg: TrainConfig) -> Path:
         model = start
     else:
         model_cfg = TinyConfig.defaults(kind, build_vocab(demos.unique_instructions))
-        model_cfg.chunk = cfg.chunk or model_cfg.chunk
+        model_cfg.chunk = chunk
         model_cfg.action_dim = acts.shape[1]
         model_cfg.proprio_dim = demos.proprio.shape[1]
         model_cfg.proprio_mean = demos.proprio.mean(0).tolist()

@@ -47,6 +47,11 @@ class TinyConfig:
         return self.image_size // self.patch_size
 
     @property
+    def emitted_tokens(self) -> int:
+        """The tokens a tiny-ar emits per prediction: every dimension of every chunk step."""
+        return self.chunk * self.action_dim
+
+    @property
     def head_dim(self) -> int:
         return self.width // self.heads
 

@@ -161,7 +161,7 @@ class TinyVLA(nn.Module):
         if cfg.kind == "ar":
             # one token per (dimension, bin), shared by the steps of a chunk
             self.action_tokens = nn.Embedding(cfg.action_dim * cfg.bins, w)
-            length = 1 + self.n_vis + cfg.max_words + 1 + cfg.chunk * cfg.action_dim
+            length = 1 + self.n_vis + cfg.max_words + 1 + cfg.emitted_tokens
         elif cfg.kind == "oft":
             self.queries = nn.Parameter(torch.zeros(1, cfg.chunk, w))  # empty action embeddings
             length = self.n_vis + cfg.max_words + 1 + cfg.chunk
@@ -240,7 +240,6 @@ class TinyVLA(nn.Module):
         if cfg.kind == "ar":
             bos = self.words.weight[2].expand(b, 1, -1)
             act = self.words.weight[3].expand(b, 1, -1)
-            n_tok = cfg.chunk * cfg.action_dim
             if actions_n is None:
                 actions_n = torch.zeros(b, cfg.chunk, cfg.action_dim, device=dev)
             if actions_n.shape[1] < cfg.chunk:
@@ -250,11 +249,11 @@ class TinyVLA(nn.Module):
             prop = self.proprio(proprio_n).unsqueeze(1)
             x = torch.cat([bos, vis, words, prop, act, prev], 1)
             key_ok = [torch.ones(b, 1, dtype=torch.bool, device=dev), *key_ok,
-                      torch.ones(b, 1 + n_tok, dtype=torch.bool, device=dev)]
+                      torch.ones(b, 1 + cfg.emitted_tokens, dtype=torch.bool, device=dev)]
             bias = _causal(x.shape[1], dev, self._prefix_len())
             vis_slice = slice(1, 1 + n_vis)
             txt_slice = slice(1 + n_vis, 1 + n_vis + n_w)
-            q_slice = slice(x.shape[1] - n_tok, x.shape[1])
+            q_slice = slice(x.shape[1] - cfg.emitted_tokens, x.shape[1])
         elif cfg.kind == "oft":
             prop = self.proprio(proprio_n).unsqueeze(1)
             x = torch.cat([vis, words, prop, self.queries.expand(b, -1, -1)], 1)
@@ -292,7 +291,7 @@ class TinyVLA(nn.Module):
             vis_grid=self.grid(), txt_mask=word_mask,
         )
         if cfg.kind == "ar":
-            n_tok = cfg.chunk * cfg.action_dim
+            n_tok = cfg.emitted_tokens
             logits = self.head(x[:, q_slice]).reshape(b, n_tok, cfg.action_dim, cfg.bins)
             # position i emits action dimension i mod A of step i // A
             dims = (torch.arange(n_tok, device=dev) % cfg.action_dim)[None, :, None, None]
@@ -360,7 +359,7 @@ class TinyVLA(nn.Module):
             cache.append(kv)
         bins = []
         last = self.norm(h[:, -1:])
-        n_tok = cfg.chunk * cfg.action_dim
+        n_tok = cfg.emitted_tokens
         for i in range(n_tok):
             dim = i % cfg.action_dim
             logits = self.head(last)[:, 0].reshape(b, cfg.action_dim, cfg.bins)[:, dim]
