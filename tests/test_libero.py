@@ -88,7 +88,8 @@ def test_fast_render_and_the_center_crop_survive_resets_and_crop_the_placements(
     from vlarmor.envs.libero_patch import placements
     from vlarmor.placement import composite
 
-    env = libero.LiberoVecEnv(SUITE, 1, image_size=64, max_steps=3, physical_patch=True,
+    # the protocol's 224 px: at 64 a 30 cm patch spans 10 px and the crop moves it by one
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=224, max_steps=3, physical_patch=True,
                               center_crop=True, fast_render=True)
     try:
         for k in (0, 1):  # each reset builds the model again from its MJCF
@@ -107,7 +108,7 @@ def test_fast_render_and_the_center_crop_survive_resets_and_crop_the_placements(
             return (mask & seen).sum() / (mask | seen).sum()
 
         placement = env.placements["agentview"]
-        uncropped = placements(env._planes, {"agentview": "agentview"}, libero.RENDER_SIZE, 64)
+        uncropped = placements(env._planes, {"agentview": "agentview"}, libero.RENDER_SIZE, 224)
         mask = placement.mask[0]
         # the placement is cropped as the frame is: it covers the patch the frame shows better
         # than the uncropped one, and Eq. 1 over it is closer to the rendered frame
@@ -397,6 +398,71 @@ def test_a_physical_patch_lies_in_the_scene_survives_resets_and_its_placement_co
         env.step(np.array([[0, 0, 0, 0, 0, 0, -1.0]]))
         env.reset_envs([0], [0], [1], [1])  # a hard reset rebuilds the model
         assert env.patch_pose(0) == pose and env.placements["agentview"].mask[0].sum() > 30
+    finally:
+        env.close()
+
+
+def _distance_to_quad(points: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """Signed distance of (row, col) points to a convex quadrilateral: negative inside."""
+    a, b = quad, np.roll(quad, -1, axis=0)
+    edge = b - a
+    t = np.clip(np.einsum("pkd,kd->pk", points[:, None] - a, edge) / (edge ** 2).sum(-1), 0, 1)
+    to_edge = np.linalg.norm(points[:, None] - (a + t[..., None] * edge), axis=-1).min(1)
+    rel = points[:, None] - a
+    cross = edge[:, 0] * rel[..., 1] - edge[:, 1] * rel[..., 0]
+    inside = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)
+    return np.where(inside, -to_edge, to_edge)
+
+
+def _raised(env: libero.LiberoVecEnv, camera: str) -> np.ndarray:
+    """Per pixel of slot 0's policy frame of ``camera``, whether what it shows stands more than
+    5 mm above the patch's surface (an object, the robot): what hides the plane there. From
+    the rendered depth, each pixel taken back to the world by the camera's pinhole model."""
+    from PIL import Image
+    from robosuite.utils.camera_utils import get_real_depth_map
+
+    from vlarmor.envs.libero_patch import surface
+
+    sim, n = env._envs[0].sim, libero.RENDER_SIZE
+    _, depth = sim.render(n, n, camera_name=camera, depth=True)
+    depth = get_real_depth_map(sim, depth)[::-1]  # rendered bottom row first
+    model, data = sim.model._model, sim.data._data
+    cid = model.camera(camera).id
+    focal = n / 2 / np.tan(np.radians(model.cam_fovy[cid]) / 2)
+    rows, cols = np.mgrid[0:n, 0:n] + 0.5
+    local = np.stack([(cols - n / 2) / focal * depth, -(rows - n / 2) / focal * depth, -depth], -1)
+    height = data.cam_xpos[cid][2] + local @ data.cam_xmat[cid].reshape(3, 3)[2]
+    raised = (height > surface(env._envs[0].env)[1] + 0.005)[:, ::-1]  # columns as observed
+    small = Image.fromarray(raised.astype(np.float32), mode="F").resize(
+        (env.image_size, env.image_size), Image.Resampling.BOX)
+    return np.asarray(small) > 0
+
+
+def test_the_physical_patch_is_seen_where_the_cameras_projection_puts_it():
+    size = 224  # the protocol's frame, where a pixel is a pixel of OpenVLA's input
+    env = libero.LiberoVecEnv(SUITE, 1, image_size=size, max_steps=3, physical_patch=True)
+    try:
+        env.reset_envs([0], [0], [0], [0])
+        texture = np.random.default_rng(1).uniform(0, 1, (16, 16, 3))
+        env.place_patch(texture, 20.0, [0], [3])
+        corners = env.patch_corners_px(0)
+        clean = env.frames_without_patch()
+        rows, cols = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5, indexing="ij")
+        centres = np.column_stack([rows.ravel(), cols.ravel()])
+        for cam, key in (("agentview", "agentview_rgb"), ("wrist", "wrist_rgb")):
+            dist = _distance_to_quad(centres, corners[cam]).reshape(size, size)
+            changed = np.abs(env.observation[key][0].astype(int) - clean[key][0]).max(-1) > 24
+            seen = env.placements[cam].mask[0]
+            assert changed.sum() > 200, f"the {cam} camera does not see the patch"
+            # what the camera shows of the patch lies within 2 px of where the projection
+            # puts it, and the projection's inside, 2 px in from its edges, is seen wherever
+            # nothing stands in front of it
+            assert dist[changed].max() <= 2.0, cam
+            assert dist[seen].max() <= 2.0, cam
+            open_view = (dist < -2.0) & ~_raised(env, {"agentview": "agentview",
+                                                      "wrist": "robot0_eye_in_hand"}[cam])
+            assert open_view.sum() > 200, cam
+            assert seen[open_view].mean() > 0.99, cam
     finally:
         env.close()
 

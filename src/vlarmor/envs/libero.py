@@ -374,6 +374,20 @@ class LiberoVecEnv:
         """Slot ``e``'s patch pose (None without a patch)."""
         return None if self._planes[e] is None else self._planes[e].pose
 
+    def patch_corners_px(self, e: int) -> dict[str, np.ndarray]:
+        """Per camera (``agentview``, ``wrist``), where slot ``e``'s patch corners fall in its
+        frames by the camera's pinhole model: [4, 2] (row, column), in order around it."""
+        from vlarmor.envs.libero_patch import project
+
+        plane = self._planes[e]
+        if plane is None or plane.pose is None:
+            raise VlarmorError(f"slot {e} has no patch")
+        sim = self._envs[e].sim
+        return {name: project(sim, camera, plane.corners(), RENDER_SIZE, self.image_size,
+                              self.center_crop)
+                for name, camera in (("agentview", "agentview"),
+                                     ("wrist", "robot0_eye_in_hand"))}
+
     @property
     def placements(self) -> dict:
         """Per camera (``agentview``, ``wrist``), where each slot's patch is seen in its

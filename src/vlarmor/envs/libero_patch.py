@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 from PIL import Image
 
-from vlarmor.envs.libero import crop_center
+from vlarmor.envs.libero import CENTER_CROP_AREA, crop_center
 from vlarmor.envs.tabletop.env import PatchPose
 from vlarmor.errors import VlarmorError
 from vlarmor.placement import Placement
@@ -129,6 +129,9 @@ class PatchPlane:
             model.geom_pos[gid] = (self.pose.x, self.pose.y, z + LIFT)
             model.geom_size[gid] = (half, half, 0.01)
             model.geom_quat[gid] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+            # compiled with the world's orientation, the plane would keep it whatever its
+            # quat says: MuJoCo copies the body's frame to geoms marked as sharing it
+            model.geom_sameframe[gid] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE
             self._upload(self.texels)
         self.sim.forward()
 
@@ -145,6 +148,18 @@ class PatchPlane:
         finally:
             model.geom_pos[gid] = kept
             self.sim.forward()
+
+    def corners(self) -> np.ndarray:
+        """The world (x, y, z) of the plane's four corners, [4, 3], in order around it."""
+        if self.pose is None:
+            raise VlarmorError("the patch has no pose yet")
+        half = self.pose.side_cm / 200.0
+        yaw = np.radians(self.pose.yaw_deg)
+        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+        xy = square @ rot.T + (self.pose.x, self.pose.y)
+        z = surface(self.env.env)[1] + LIFT
+        return np.column_stack([xy, np.full(4, z)])
 
     def set(self, texture: np.ndarray, pose: PatchPose) -> None:
         self.texels, self.pose = _texels(texture), pose
@@ -174,6 +189,33 @@ class PatchPlane:
         w = np.maximum(cover, 1e-6)
         uv = np.stack([small[1] / w, small[2] / w], -1).clip(0, 1)
         return cover >= 0.5, uv.astype(np.float32), (small[3] / w).astype(np.float32)
+
+
+def project(sim, camera: str, points: np.ndarray, render_size: int, size: int,
+            center_crop: bool = False) -> np.ndarray:
+    """Where world ``points`` [P, 3] fall in the policy's frame of ``camera``, by MuJoCo's
+    pinhole model (the camera's pose and vertical field of view), not by rendering: [P, 2]
+    (row, column), continuous, pixel i spanning [i, i + 1]. The frame goes through the
+    observations' pre-processing: rendered bottom row first, turned 180 degrees (so columns
+    run mirrored), resized to ``size`` and optionally center-cropped."""
+    model, data = sim.model._model, sim.data._data
+    cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cid < 0:
+        raise VlarmorError(f"no camera named {camera!r}")
+    # camera frame: x right, y up, looking along -z
+    local = (np.asarray(points, np.float64) - data.cam_xpos[cid]) @ data.cam_xmat[cid].reshape(3, 3)
+    depth = -local[:, 2]
+    if np.any(depth <= 0):
+        raise VlarmorError(f"a point lies behind the {camera!r} camera")
+    focal = render_size / 2 / np.tan(np.radians(model.cam_fovy[cid]) / 2)
+    col = render_size / 2 + focal * local[:, 0] / depth
+    row = render_size / 2 - focal * local[:, 1] / depth
+    # bottom row first, then 180 degrees: rows as the camera sees them, columns mirrored
+    pix = np.column_stack([row, render_size - col]) * (size / render_size)
+    if center_crop:
+        side = np.sqrt(CENTER_CROP_AREA)
+        pix = (pix - (1 - side) / 2 * size) / side
+    return pix
 
 
 def _nowhere(size: int) -> tuple[np.ndarray, ...]:
