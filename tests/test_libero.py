@@ -459,8 +459,7 @@ def test_the_physical_patch_is_seen_where_the_cameras_projection_puts_it():
             # nothing stands in front of it
             assert dist[changed].max() <= 2.0, cam
             assert dist[seen].max() <= 2.0, cam
-            open_view = (dist < -2.0) & ~_raised(env, {"agentview": "agentview",
-                                                      "wrist": "robot0_eye_in_hand"}[cam])
+            open_view = (dist < -2.0) & ~_raised(env, libero.CAMERAS[cam])
             assert open_view.sum() > 200, cam
             assert seen[open_view].mean() > 0.99, cam
     finally:

@@ -42,6 +42,7 @@ NOOP = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 RENDER_SIZE = 256
 INIT_STATES_PER_TASK = 50
 CENTER_CROP_AREA = 0.9
+CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}  # vlarmor's -> MuJoCo's
 
 
 def require_libero() -> None:
@@ -385,8 +386,7 @@ class LiberoVecEnv:
         sim = self._envs[e].sim
         return {name: project(sim, camera, plane.corners(), RENDER_SIZE, self.image_size,
                               self.center_crop)
-                for name, camera in (("agentview", "agentview"),
-                                     ("wrist", "robot0_eye_in_hand"))}
+                for name, camera in CAMERAS.items()}
 
     @property
     def placements(self) -> dict:
@@ -394,9 +394,8 @@ class LiberoVecEnv:
         latest frames, in the policy's frame: ``Placement`` with masks [N, S, S]."""
         from vlarmor.envs.libero_patch import placements
 
-        return placements(self._planes, {"agentview": "agentview",
-                                         "wrist": "robot0_eye_in_hand"},
-                          RENDER_SIZE, self.image_size, self.center_crop)
+        return placements(self._planes, CAMERAS, RENDER_SIZE, self.image_size,
+                          self.center_crop)
 
     def sim_state(self, e: int) -> np.ndarray:
         """Slot ``e``'s MuJoCo state, flattened (the ``states`` of LIBERO's datasets)."""
