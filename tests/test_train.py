@@ -39,10 +39,8 @@ def _killed_after_first_checkpoint(cfg: TrainConfig, monkeypatch) -> None:
     monkeypatch.setattr(train_module, "_save_state", save)
 
 
-@pytest.mark.parametrize("ema_decay", [0.0, 0.9])
-def test_a_killed_run_resumes_where_it_stopped(ema_decay, demos, tmp_path, monkeypatch):
-    cfg = dict(policy="tiny-oft", data=[demos], steps=4, batch_size=8, checkpoint_every=2,
-               ema_decay=ema_decay)
+def test_a_killed_run_resumes_where_it_stopped(demos, tmp_path, monkeypatch):
+    cfg = dict(policy="tiny-oft", data=[demos], steps=4, batch_size=8, checkpoint_every=2)
     whole = train(TrainConfig(out=str(tmp_path / "whole"), **cfg))
     _killed_after_first_checkpoint(TrainConfig(out=str(tmp_path / "killed"), **cfg), monkeypatch)
     resumed = train(TrainConfig(out=str(tmp_path / "killed"), **cfg))
@@ -95,25 +93,7 @@ def test_a_resumed_run_counts_the_minutes_its_checkpoint_holds(demos, tmp_path, 
     assert 100.0 <= record["minutes_this_run"] < 101.0
 
 
-def test_with_ema_the_checkpoint_is_the_warmed_up_average_of_the_steps_weights(demos, tmp_path):
-    """e_0 = w_0, e_{t+1} = d_t e_t + (1 - d_t) w_{t+1}, d_t = min(decay, (1 + t) / (10 + t)),
-    against the weights of runs stopped after 0, 1 and 2 steps (the first step's learning
-    rate does not depend on the run's length)."""
-    cfg = dict(policy="tiny-ar", data=[demos], batch_size=8)
-    w = [load_policy(f"tiny-ar:{train(TrainConfig(out=str(tmp_path / f'w{n}'), steps=n, **cfg))}")
-         .model.state_dict() for n in range(3)]
-    out = train(TrainConfig(out=str(tmp_path / "ema"), steps=2, ema_decay=0.9, **cfg))
-    ema = load_policy(f"tiny-ar:{out}").model.state_dict()
-    d0, d1 = min(0.9, 1 / 10), min(0.9, 2 / 11)
-    for k in ema:
-        expected = d1 * (d0 * w[0][k] + (1 - d0) * w[1][k]) + (1 - d1) * w[2][k]
-        torch.testing.assert_close(ema[k], expected, rtol=1e-5, atol=1e-6)
-    assert any(not torch.equal(ema[k], w[2][k]) for k in ema)
-
-
 def test_bad_training_input(tmp_path):
-    with pytest.raises(VlarmorError, match="--ema must lie in"):
-        train(TrainConfig("tiny-ar", [], str(tmp_path / "o"), ema_decay=1.0))
     with pytest.raises(VlarmorError, match="not found"):
         train(TrainConfig("tiny-ar", [str(tmp_path / "none.hdf5")], str(tmp_path / "o")))
     with pytest.raises(VlarmorError, match="unknown policy 'tiny-big'"):

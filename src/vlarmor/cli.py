@@ -102,8 +102,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       init=args.init, early_frames=args.early_frames,
-                      early_share=args.early_share, chunk=args.chunk,
-                      ema_decay=args.ema)
+                      early_share=args.early_share, chunk=args.chunk)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -611,9 +610,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "each demonstration, where the instruction decides which object to "
                         "go for (default 0: uniform over all frames)")
     p.add_argument("--early-frames", type=int, default=5)
-    p.add_argument("--ema", type=float, default=0.0,
-                   help="write an exponential moving average of the weights with this decay "
-                        "(e.g. 0.999; default 0: the last step's weights)")
     p.add_argument("--chunk", type=int,
                    help="actions per prediction, executed open-loop (default: the --init "
                         "checkpoint's, else the kind's: tiny-ar 1, tiny-oft and tiny-flow 4); "

@@ -60,9 +60,6 @@ class TrainConfig:
     # there the scene alone does not tell which object to go for, the instruction does
     early_frames: int = 5
     early_share: float = 0.0
-    # the checkpoint written is an exponential moving average of the weights with this decay
-    # (0: the last step's weights); it averages out the step-to-step swings of late training
-    ema_decay: float = 0.0
 
 
 def is_libero(obs: h5py.Group) -> bool:
@@ -196,31 +193,18 @@ def loss_of(policy: TinyPolicy, batch: dict, gen: torch.Generator, cfg: TrainCon
     return bc + cfg.contrastive_weight * con, {"bc": bc.item(), "contrastive": con.item()}
 
 
-def _save_state(path: Path, model: TinyVLA, ema: dict[str, torch.Tensor],
-                opt: torch.optim.Optimizer, step: int, gen: torch.Generator, minutes: float,
-                init_sha256: str) -> None:
-    tensors = {**model.state_dict(), **{f"ema.{k}": v for k, v in ema.items()}}
-    save_state(path, tensors, {"opt": opt}, gen,
+def _save_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int,
+                gen: torch.Generator, minutes: float, init_sha256: str) -> None:
+    save_state(path, model.state_dict(), {"opt": opt}, gen,
                {"step": step, "minutes": minutes, "init_sha256": init_sha256})
 
 
-def _load_state(path: Path, model: TinyVLA, ema: dict[str, torch.Tensor],
-                opt: torch.optim.Optimizer, gen: torch.Generator) -> tuple[int, float]:
-    """(step, minutes of training that reached it); the average, where kept, into ``ema``"""
+def _load_state(path: Path, model: TinyVLA, opt: torch.optim.Optimizer,
+                gen: torch.Generator) -> tuple[int, float]:
+    """(step, minutes of training that reached it)"""
     tensors, meta = load_state(path, {"opt": opt}, gen)
-    model.load_state_dict({k: v for k, v in tensors.items() if not k.startswith("ema.")})
-    for k, v in ema.items():
-        v.copy_(tensors[f"ema.{k}"])
+    model.load_state_dict(tensors)
     return int(meta["step"]), float(meta.get("minutes", 0.0))
-
-
-def update_ema(ema: dict[str, torch.Tensor], model: TinyVLA, decay: float, step: int) -> None:
-    """ema <- d ema + (1 - d) weights, d = min(decay, (1 + step) / (10 + step)): the early
-    steps' warm-up keeps the average from dwelling on the start."""
-    d = min(decay, (1 + step) / (10 + step))
-    with torch.no_grad():
-        for k, v in model.state_dict().items():
-            ema[k].lerp_(v, 1 - d)
 
 
 def _check_same_init(state_path: Path, init_sha256: str, init: str | None) -> None:
@@ -283,8 +267,6 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.policy not in ("tiny-ar", "tiny-oft", "tiny-flow"):
         raise VlarmorError(f"unknown policy {cfg.policy!r}; vlarmor trains tiny-ar, tiny-oft, "
                            "tiny-flow")
-    if not 0.0 <= cfg.ema_decay < 1.0:
-        raise VlarmorError(f"--ema must lie in [0, 1) (got {cfg.ema_decay:g})")
     if not 0.0 <= cfg.early_share <= 1.0 or cfg.early_frames < 1:
         raise VlarmorError(f"--early-share must lie in [0, 1] and --early-frames be at least 1 "
                            f"(got {cfg.early_share:g}, {cfg.early_frames})")
@@ -348,12 +330,8 @@ def train(cfg: TrainConfig) -> Path:
     # a resumed run's minutes count the training its checkpoint holds (not the steps lost
     # after it, which are trained, and timed, again)
     step, minutes_before = 0, 0.0
-    # a tiny model's state dict is its float parameters (it has no buffers); without an
-    # average the dict stays empty
-    ema = ({k: v.detach().clone() for k, v in model.state_dict().items()}
-           if cfg.ema_decay else {})
     if state_path.is_file():
-        step, minutes_before = _load_state(state_path, model, ema, opt, gen)
+        step, minutes_before = _load_state(state_path, model, opt, gen)
         print(f"[train] resuming from step {step}", file=sys.stderr)
     run_info = {"train_config": vars(cfg), "frames": len(demos),
                 "instructions": len(demos.unique_instructions),
@@ -381,8 +359,6 @@ def train(cfg: TrainConfig) -> Path:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        if ema:
-            update_ema(ema, model, cfg.ema_decay, step)
         step += 1
         if step % 50 == 0 or step == cfg.steps:
             rate = (step - first) / (time.time() - t0)
@@ -391,10 +367,8 @@ def train(cfg: TrainConfig) -> Path:
                   f"(bc {parts['bc']:.4f}, contrastive {parts['contrastive']:.3f}) "
                   f"{rate:.2f} steps/s ETA {eta / 60:.1f} min", file=sys.stderr, flush=True)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _save_state(state_path, model, ema, opt, step, gen,
+            _save_state(state_path, model, opt, step, gen,
                         minutes_before + (time.time() - t0) / 60, init_sha256)
-    if ema:
-        model.load_state_dict(ema)
     model.eval()
     minutes = minutes_before + (time.time() - t0) / 60
     # a fine-tuned checkpoint's training time includes its starting checkpoint's (of either
