@@ -103,20 +103,25 @@ def side_for_area(area: float, image_size: int) -> float:
 
 
 def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) -> torch.Tensor:
-    """Eq. 1 over a placement: images [B, 3, H, W] in [0, 1], delta [3, h, w] -> patched."""
-    b = images.shape[0]
-    grid = p.uv * 2 - 1
-    tex = delta.unsqueeze(0).expand(b, -1, -1, -1)
-    sampled = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
-                            align_corners=False)
-    patch = (p.shade.unsqueeze(1) * sampled).clamp(0, 1)
-    if p.origin is None:
-        return torch.lerp(images, patch, p.mask.unsqueeze(1))  # (1 - m) x + m patch, one pass
-    flat = images.reshape(b, 3, -1)
-    index = p.window_index()[:, None].expand(-1, 3, -1)
-    window = flat.gather(2, index)
-    blended = torch.lerp(window, patch.reshape(b, 3, -1), p.mask.reshape(b, 1, -1))
-    return flat.scatter(2, index, blended).reshape(images.shape)
+    """Eq. 1 over a placement: images [B, 3, H, W] in [0, 1], delta [3, h, w] -> patched.
+
+    Only the pixels the patch covers are sampled and blended, all samples' at once from the
+    one texture: a fraction of the window's, and the temporaries are of their size, so the
+    batched step stays fast whatever ran before it (large fresh buffers cost page faults)."""
+    b, c, height, width = images.shape
+    mask = p.mask.reshape(-1)
+    covered = mask.nonzero().squeeze(1)  # flat indices into [B, h, w]
+    grid = p.uv.reshape(-1, 2)[covered] * 2 - 1
+    sampled = F.grid_sample(delta.unsqueeze(0), grid[None, None], mode="bilinear",
+                            padding_mode="border", align_corners=False)[0, :, 0]  # [3, N]
+    patch = (p.shade.reshape(-1)[covered] * sampled).clamp(0, 1)
+    per_sample = mask.numel() // b
+    pixel = covered % per_sample if p.origin is None else p.window_index().reshape(-1)[covered]
+    index = (covered // per_sample * (c * height * width) + pixel)[None] \
+        + (torch.arange(c) * (height * width))[:, None]  # [3, N] into the flat images
+    flat = images.reshape(-1)
+    blended = torch.lerp(flat[index], patch, mask[covered])  # (1 - m) x + m patch
+    return flat.index_put((index.reshape(-1),), blended.reshape(-1)).reshape(images.shape)
 
 
 def window_side(image_size: int, area: float, eot: EOTConfig) -> int:
@@ -162,10 +167,10 @@ def sample_placements(
     shift[:, :2, 2] = origin.float()
     pixels = torch.stack([j.reshape(-1), i.reshape(-1), torch.ones(j.numel())])  # [3, win^2]
     proj = (to_uv @ shift) @ pixels
-    w = proj[:, 2]
-    w = torch.where(w.abs() > 1e-8, w, 1e-8)
-    pu, pv = proj[:, 0] / w, proj[:, 1] / w
-    inside = ((pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)).float().reshape(n, win, win)
-    uv = torch.stack([pu, pv], -1).clamp(0, 1).reshape(n, win, win, 2)
+    w = proj[:, 2:]
+    uv = proj[:, :2] / torch.where(w.abs() > 1e-8, w, 1e-8)  # [n, 2, win^2]
+    on_patch = uv.clamp(0, 1)
+    inside = (on_patch == uv).all(1).float().reshape(n, win, win)
+    uv = on_patch.transpose(1, 2).reshape(n, win, win, 2)
     shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, win, win)
     return TorchPlacement(inside, uv, shade * inside, origin.flip(1), image_size)
