@@ -18,7 +18,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
     [str(SRC), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
 
 import vlarmor  # noqa: E402
-from vlarmor.runinfo import git_output, sgemm_gflops  # noqa: E402
+from vlarmor.runinfo import code_dirty, git_output, sgemm_gflops  # noqa: E402
 
 if not Path(vlarmor.__file__).resolve().is_relative_to(SRC):
     sys.exit(f"benchmarks: vlarmor was imported from {vlarmor.__file__} before {SRC} could "
@@ -56,14 +56,11 @@ def machine() -> dict:
 
 def record(name: str, metrics: dict, details: dict | None = None) -> Path:
     """Write ``benchmarks/results/NAME.json`` and return its path."""
-    # uncommitted code would make the commit a lie; other result files do not count
-    dirty = bool(git_output("status", "--porcelain", "--", "src", "benchmarks",
-                      ":!benchmarks/results"))
     result = {
         "name": name,
         "command": "python " + " ".join([os.path.relpath(sys.argv[0]), *sys.argv[1:]]),
         "commit": git_output("rev-parse", "HEAD"),
-        "dirty": dirty,
+        "dirty": code_dirty(),
         "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine(),
         "metrics": metrics,

@@ -30,7 +30,7 @@ class TorchPlacement:
     """mask [B, h, w] float, uv [B, h, w, 2], shade [B, h, w] over a window of the image whose
     top-left pixel (row, col) is ``origin`` [B, 2]; without an origin the window is the whole
     image. EOT draws keep to a window around the patch: the patch covers a few percent of the
-    image, so sampling and compositing only there is several times cheaper."""
+    image, so drawing only there is several times cheaper."""
 
     mask: torch.Tensor
     uv: torch.Tensor
@@ -105,9 +105,9 @@ def side_for_area(area: float, image_size: int) -> float:
 def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) -> torch.Tensor:
     """Eq. 1 over a placement: images [B, 3, H, W] in [0, 1], delta [3, h, w] -> patched.
 
-    Only the pixels the patch covers are sampled and blended, all samples' at once from the
-    one texture: a fraction of the window's, and the temporaries are of their size, so the
-    batched step stays fast whatever ran before it (large fresh buffers cost page faults)."""
+    Only the pixels the patch covers are sampled and blended, every sample's at once from the
+    one texture: a fraction of the window's. The temporaries are of their size, which matters
+    on the CPU, where every large fresh buffer costs page faults."""
     b, c, height, width = images.shape
     mask = p.mask.reshape(-1)
     covered = mask.nonzero().squeeze(1)  # flat indices into [B, h, w]

@@ -11,9 +11,13 @@ from pathlib import Path
 import vlarmor
 
 
-def git_output(*args: str) -> str | None:
+ROOT = Path(__file__).resolve().parents[2]
+# what a run or a benchmark executes: result files and documentation elsewhere do not count
+CODE = ("src", "benchmarks", "pyproject.toml", ":!benchmarks/results")
+
+
+def git_output(*args: str, root: Path = ROOT) -> str | None:
     """stdout of ``git ARGS`` in the repository, None where git fails or is missing."""
-    root = Path(__file__).resolve().parents[2]
     try:
         out = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
                              timeout=10)
@@ -24,6 +28,12 @@ def git_output(*args: str) -> str | None:
 
 def git_commit() -> str | None:
     return git_output("rev-parse", "HEAD") or None
+
+
+def code_dirty(root: Path = ROOT) -> bool:
+    """Whether the code differs from the commit (uncommitted or untracked files in ``CODE``):
+    then the commit alone does not reproduce what ran."""
+    return bool(git_output("status", "--porcelain", "--", *CODE, root=root))
 
 
 def sgemm_gflops(seconds: float = 0.5) -> float:
@@ -49,8 +59,7 @@ def run_record() -> dict:
             versions[name] = None
     return {
         "commit": git_commit(),
-        # uncommitted changes to tracked files: the commit alone does not reproduce the run
-        "dirty": bool(git_output("status", "--porcelain", "--untracked-files=no")),
+        "dirty": code_dirty(),
         "versions": versions,
         "machine": platform.platform(),
         "started": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
