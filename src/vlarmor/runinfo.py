@@ -10,7 +10,6 @@ from pathlib import Path
 
 import vlarmor
 
-
 ROOT = Path(__file__).resolve().parents[2]
 # what a run or a benchmark executes: result files and documentation elsewhere do not count
 CODE = ("src", "benchmarks", "pyproject.toml", ":!benchmarks/results")
