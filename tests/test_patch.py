@@ -56,6 +56,21 @@ def test_eq1_leaves_pixels_outside_the_mask_untouched_and_grads_reach_only_the_p
     assert torch.all(images.grad[~outside] == 0) and torch.all(images.grad[outside] == 1)
 
 
+def test_a_placement_that_covers_nothing_leaves_the_images_as_they_are():
+    # a physical patch out of a camera's view, in some samples of a batch or in all of them
+    images = torch.rand(3, 3, 64, 64)
+    delta = torch.rand(3, 12, 12, requires_grad=True)
+    p = draw(n=3)
+    p.mask[1] = 0
+    out = apply_patch(images, delta, p)
+    assert torch.equal(out[1], images[1]) and not torch.equal(out[0], images[0])
+    p.mask.zero_()
+    out = apply_patch(images, delta, p)
+    assert torch.equal(out, images)
+    out.sum().backward()
+    assert torch.equal(delta.grad, torch.zeros_like(delta))
+
+
 def test_batched_eot_equals_a_per_sample_loop():
     images = torch.rand(5, 3, 64, 64)
     delta = torch.rand(3, 12, 12)
