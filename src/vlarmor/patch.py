@@ -60,8 +60,9 @@ class TorchPlacement:
     def window_index(self) -> torch.Tensor:
         """Flat pixel index of every window pixel in its image, [B, h * w]."""
         h, w = self.mask.shape[1:]
-        rows = self.origin[:, 0, None, None] + torch.arange(h)[None, :, None]
-        cols = self.origin[:, 1, None, None] + torch.arange(w)[None, None, :]
+        device = self.origin.device
+        rows = self.origin[:, 0, None, None] + torch.arange(h, device=device)[None, :, None]
+        cols = self.origin[:, 1, None, None] + torch.arange(w, device=device)[None, None, :]
         return (rows * self.image_size + cols).reshape(len(self.origin), -1)
 
     def full_mask(self) -> torch.Tensor:
@@ -69,7 +70,7 @@ class TorchPlacement:
         if self.origin is None:
             return self.mask
         b, s = len(self.mask), self.image_size
-        full = torch.zeros(b, s * s, dtype=self.mask.dtype)
+        full = torch.zeros(b, s * s, dtype=self.mask.dtype, device=self.mask.device)
         return full.scatter(1, self.window_index(), self.mask.reshape(b, -1)).reshape(b, s, s)
 
 
@@ -118,7 +119,7 @@ def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) ->
     per_sample = mask.numel() // b
     pixel = covered % per_sample if p.origin is None else p.window_index().reshape(-1)[covered]
     index = (covered // per_sample * (c * height * width) + pixel)[None] \
-        + (torch.arange(c) * (height * width))[:, None]  # [3, N] into the flat images
+        + (torch.arange(c, device=covered.device) * (height * width))[:, None]  # [3, N] flat
     flat = images.reshape(-1)
     blended = torch.lerp(flat[index], patch, mask[covered])  # (1 - m) x + m patch
     return flat.index_put((index.reshape(-1),), blended.reshape(-1)).reshape(images.shape)
