@@ -39,15 +39,6 @@ def test_misalignment_loss_by_hand():
     assert math.isclose(misalignment_loss(adv, clean, text).item(), expected, rel_tol=1e-6)
 
 
-def test_expected_actions_are_the_probability_weighted_bin_centres():
-    from vlarmor.attacks.objectives import expected_actions
-
-    logits = torch.full((1, 2, 4), -1e9)
-    logits[0, 0, 0] = 0.0  # all mass on bin 0, centre -0.75
-    logits[0, 1, 1:3] = 0.0  # half on bin 1 (-0.25), half on bin 2 (0.25)
-    assert torch.allclose(expected_actions(logits), torch.tensor([[-0.75, 0.0]]))
-
-
 def test_uada_loss_is_lowest_at_the_opposite_extreme():
     from vlarmor.attacks.objectives import uada_loss
 

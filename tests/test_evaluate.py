@@ -184,6 +184,17 @@ def test_weights_digest_reads_bfloat16_weights_and_changes_with_them():
     assert weights_digest(Policy()) != first
 
 
+def test_weights_digest_changes_with_the_config_alone():
+    """A tiny-ar read out another way acts otherwise with the same weights: a run directory
+    made with one must not resume with the other."""
+    from vlarmor.evaluate.rollout import weights_digest
+
+    policy = load_policy("tiny-ar", "object")
+    first = weights_digest(policy)
+    policy.model.cfg.action_readout = "argmax"
+    assert weights_digest(policy) != first
+
+
 def test_libero_protocol_options_are_refused_on_the_tabletop(tmp_path, capsys):
     from vlarmor.cli import main
 

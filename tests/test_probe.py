@@ -11,7 +11,7 @@ from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA
 from vlarmor.policies.tiny.model import Attention
 from vlarmor.policies.tiny.tokenizer import build_vocab
-from vlarmor.probe import Probe, VisGrid, patch_tokens
+from vlarmor.probe import Probe, VisGrid, expected_actions, patch_tokens
 
 VOCAB = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
 KINDS = ["ar", "oft", "flow"]
@@ -137,6 +137,8 @@ def test_act_returns_one_action_per_environment(kind, chunk):
 
 @pytest.mark.parametrize("chunk", [1, 3])
 def test_ar_decoding_matches_teacher_forcing(chunk):
+    """Greedy tokens fed back, as teacher forcing on them computes; the action is read out of
+    each token's distribution, the greedy bin's centre or the expected one."""
     policy = make_policy("ar", chunk)
     with torch.no_grad():
         for p in policy.model.parameters():
@@ -144,13 +146,24 @@ def test_ar_decoding_matches_teacher_forcing(chunk):
     obs, images, text, proprio, _ = batch(policy)
     ids, mask = policy.tokenizer.encode(text)
     p_n = policy.normalise_proprio(proprio)
-    decoded = policy.model.decode_ar({k: v.detach() for k, v in images.items()}, ids, mask, p_n)
-    assert decoded.shape == (3, chunk, 4)
+    images = {k: v.detach() for k, v in images.items()}
+    policy.model.cfg.action_readout = "argmax"
+    greedy = policy.model.decode_ar(images, ids, mask, p_n)
+    assert greedy.shape == (3, chunk, 4)
     if chunk > 1:
         with pytest.raises(ValueError, match=f"chunks of {chunk}: teacher forcing needs"):
-            policy.model(images, ids, mask, p_n, actions_n=decoded[:, :1])
-    out = policy.model(images, ids, mask, p_n, actions_n=decoded)
-    assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), decoded)
+            policy.model(images, ids, mask, p_n, actions_n=greedy[:, :1])
+    out = policy.model(images, ids, mask, p_n, actions_n=greedy)
+    assert torch.equal(policy.model.centres(out.action_logits.argmax(-1)), greedy)
+    policy.model.cfg.action_readout = "expected"
+    expected = policy.model.decode_ar(images, ids, mask, p_n)
+    assert torch.allclose(expected, expected_actions(out.action_logits), atol=1e-6)
+    assert not torch.allclose(expected, greedy)
+
+
+def test_an_unknown_action_readout_is_refused():
+    with pytest.raises(ValueError, match="unknown action_readout 'mode'"):
+        TinyConfig("ar", VOCAB, action_readout="mode")
 
 
 @pytest.mark.parametrize("kind", ["ar", "oft"])
@@ -247,3 +260,10 @@ def test_oft_reaches_its_labels_with_gradient_left_and_executes_within_range():
     actions = policy.predict(obs, text)  # beyond +1 in normalised units: executed at q99
     q99 = np.asarray(policy.cfg.action_q99, np.float32)
     np.testing.assert_allclose(actions, np.broadcast_to(q99, actions.shape), rtol=1e-6)
+
+
+def test_expected_actions_are_the_probability_weighted_bin_centres():
+    logits = torch.full((1, 2, 4), -1e9)
+    logits[0, 0, 0] = 0.0  # all mass on bin 0, centre -0.75
+    logits[0, 1, 1:3] = 0.0  # half on bin 1 (-0.25), half on bin 2 (0.25)
+    assert torch.allclose(expected_actions(logits), torch.tensor([[-0.75, 0.0]]))

@@ -68,6 +68,15 @@ class ProbeOutput:
     txt_mask: torch.Tensor | None = None
 
 
+def expected_actions(action_logits: torch.Tensor) -> torch.Tensor:
+    """The expected bin of each action dimension, as an action in [-1, 1]: [..., bins] ->
+    [...], the bin centres weighted by their probabilities. Differentiable, unlike the argmax
+    a token-emitting policy decodes with."""
+    bins = action_logits.shape[-1]
+    centres = -1 + (torch.arange(bins, device=action_logits.device) + 0.5) * 2 / bins
+    return action_logits.softmax(-1) @ centres
+
+
 @runtime_checkable
 class Probe(Protocol):
     """A policy as vlarmor sees it."""

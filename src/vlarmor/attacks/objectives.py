@@ -44,14 +44,6 @@ def misalignment_loss(z_adv: torch.Tensor, z_clean: torch.Tensor, z_text: torch.
 
 
 # ---------------------------------------------------------------------- baselines
-def expected_actions(action_logits: torch.Tensor) -> torch.Tensor:
-    """The expected bin of each action dimension, as an action in [-1, 1]: [B, A, bins] ->
-    [B, A]. Differentiable, unlike the argmax a token-emitting policy decodes with."""
-    bins = action_logits.shape[-1]
-    centres = -1 + (torch.arange(bins, device=action_logits.device) + 0.5) * 2 / bins
-    return action_logits.softmax(-1) @ centres
-
-
 def uada_loss(pred_n: torch.Tensor, gt_n: torch.Tensor, fidelity: torch.Tensor,
               eps: float = 1e-3) -> torch.Tensor:
     """UADA (Wang et al., ICCV 2025): drive every action dimension to the extreme opposite the

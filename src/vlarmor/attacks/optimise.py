@@ -32,7 +32,6 @@ from vlarmor.attacks.objectives import (
     default_palette,
     edpa_alignment_loss,
     edpa_repulsion_loss,
-    expected_actions,
     feature_dispersion_loss,
     misalignment_loss,
     nps_loss,
@@ -49,7 +48,7 @@ from vlarmor.patch import (
     sample_placements,
     side_for_area,
 )
-from vlarmor.probe import ProbeOutput, patch_tokens
+from vlarmor.probe import ProbeOutput, expected_actions, patch_tokens
 
 # weights of the minimised sum; AGSD is Eq. 3, the ablations are the paper's Fig. 4
 METHODS: dict[str, dict[str, float]] = {

@@ -97,15 +97,19 @@ def failure_rates(rows: list[tuple], seeds: list[int]) -> dict:
 
 
 def weights_digest(policy) -> str:
-    """A digest of the policy's weights (its torch module's state), "" for a policy with none:
-    a run directory resumes only with the weights it started with. A policy served by a Ray
-    actor computes it there."""
+    """A digest of the policy's weights (its torch module's state) and of its model's config
+    where it has one (a tiny VLA's action read-out changes its actions, not its weights), ""
+    for a policy with none: a run directory resumes only with the policy it started with. A
+    policy served by a Ray actor computes it there."""
     if callable(getattr(policy, "weights_digest", None)):
         return policy.weights_digest()
     model = getattr(policy, "model", None)
     if not isinstance(model, torch.nn.Module):
         return ""
     h = hashlib.sha256()
+    cfg = getattr(model, "cfg", None)
+    if callable(getattr(cfg, "to_dict", None)):
+        h.update(json.dumps(cfg.to_dict(), sort_keys=True).encode())
     for name, t in model.state_dict().items():
         h.update(name.encode())
         # the raw bytes: numpy has no bfloat16, the dtype 7B models are evaluated in

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 KINDS = ("ar", "oft", "flow")
+READOUTS = ("expected", "argmax")
 
 
 @dataclass
@@ -27,6 +28,10 @@ class TinyConfig:
     proprio_dim: int = 4
     chunk: int = 1
     bins: int = 256
+    # ar: how each decoded token's distribution becomes the action executed: "expected", the
+    # probability-weighted mean of its bin centres, or "argmax", the greedy bin's centre
+    # (OpenVLA's). The token fed back to the next step is the greedy one either way.
+    action_readout: str = "expected"
     embed_dim: int = 64
     flow_steps: int = 5
     # ar and oft: the prefix ([BOS,] vision, words) attends bidirectionally (a prefix LM), so
@@ -41,6 +46,9 @@ class TinyConfig:
         self.cameras = tuple(self.cameras)
         if self.kind not in KINDS:
             raise ValueError(f"unknown tiny VLA kind {self.kind!r}; known: {', '.join(KINDS)}")
+        if self.action_readout not in READOUTS:
+            raise ValueError(f"unknown action_readout {self.action_readout!r}; known: "
+                             f"{', '.join(READOUTS)}")
 
     @property
     def grid(self) -> int:

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vlarmor.policies.tiny.config import TinyConfig
-from vlarmor.probe import ProbeOutput, VisGrid
+from vlarmor.probe import ProbeOutput, VisGrid, expected_actions
 
 OFT_RANGE = 1.02  # tiny-oft's outputs span +-OFT_RANGE; +-1 is reached at tanh = 0.98
 NEG = -1e9
@@ -336,8 +336,9 @@ class TinyVLA(nn.Module):
     @torch.no_grad()
     def decode_ar(self, images: dict[str, torch.Tensor], ids: torch.Tensor,
                   word_mask: torch.Tensor, proprio_n: torch.Tensor) -> torch.Tensor:
-        """Greedy autoregressive decoding with a key/value cache: normalised actions [B, K, A]
-        (bin centres). The same computation as ``forward`` with teacher forcing."""
+        """Greedy autoregressive decoding with a key/value cache: normalised actions [B, K, A],
+        read out of each token's distribution as ``cfg.action_readout`` says. The same
+        computation as ``forward`` with teacher forcing on the greedy tokens."""
         cfg = self.cfg
         feats, _ = self.visual(images)
         b, dev = feats.shape[0], feats.device
@@ -357,13 +358,15 @@ class TinyVLA(nn.Module):
         for block in self.blocks:
             h, _, _, _, kv = block(h, prefix_bias, need_probs=False)
             cache.append(kv)
-        bins = []
+        bins, actions = [], []
         last = self.norm(h[:, -1:])
         n_tok = cfg.emitted_tokens
         for i in range(n_tok):
             dim = i % cfg.action_dim
             logits = self.head(last)[:, 0].reshape(b, cfg.action_dim, cfg.bins)[:, dim]
             bins.append(logits.argmax(-1))
+            actions.append(expected_actions(logits) if cfg.action_readout == "expected"
+                           else self.centres(bins[-1]))
             if i == n_tok - 1:
                 break
             tok = self.action_tokens(bins[-1] + dim * cfg.bins)[:, None] + self.pos[:, n + i]
@@ -373,7 +376,7 @@ class TinyVLA(nn.Module):
                 h, _, _, _, kv = block(h, pad, extra_kv=cache[layer], need_probs=False)
                 cache[layer] = kv
             last = self.norm(h)
-        return self.centres(torch.stack(bins, 1)).reshape(b, cfg.chunk, cfg.action_dim)
+        return torch.stack(actions, 1).reshape(b, cfg.chunk, cfg.action_dim)
 
     def _prefix_kv(self, layer: int, h: torch.Tensor):
         b, n, _ = h.shape
