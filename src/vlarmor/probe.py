@@ -68,12 +68,17 @@ class ProbeOutput:
     txt_mask: torch.Tensor | None = None
 
 
+def bin_centres(bins: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """The centre in [-1, 1] of each action bin index, of ``n_bins`` equal bins."""
+    return -1 + (bins.float() + 0.5) * 2 / n_bins
+
+
 def expected_actions(action_logits: torch.Tensor) -> torch.Tensor:
     """The expected bin of each action dimension, as an action in [-1, 1]: [..., bins] ->
     [...], the bin centres weighted by their probabilities. Differentiable, unlike the argmax
     a token-emitting policy decodes with."""
-    bins = action_logits.shape[-1]
-    centres = -1 + (torch.arange(bins, device=action_logits.device) + 0.5) * 2 / bins
+    n_bins = action_logits.shape[-1]
+    centres = bin_centres(torch.arange(n_bins, device=action_logits.device), n_bins)
     return action_logits.softmax(-1) @ centres
 
 

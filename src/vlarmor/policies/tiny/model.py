@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vlarmor.policies.tiny.config import TinyConfig
-from vlarmor.probe import ProbeOutput, VisGrid, expected_actions
+from vlarmor.probe import ProbeOutput, VisGrid, bin_centres, expected_actions
 
 OFT_RANGE = 1.02  # tiny-oft's outputs span +-OFT_RANGE; +-1 is reached at tanh = 0.98
 NEG = -1e9
@@ -211,7 +211,7 @@ class TinyVLA(nn.Module):
         return b.clamp(0, self.cfg.bins - 1)
 
     def centres(self, bins: torch.Tensor) -> torch.Tensor:
-        return -1 + (bins.float() + 0.5) * 2 / self.cfg.bins
+        return bin_centres(bins, self.cfg.bins)
 
     # ------------------------------------------------------------------ forward
     def forward(
