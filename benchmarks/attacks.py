@@ -26,12 +26,14 @@ started again with the same command, continues with nothing lost or counted twic
 
 ``--speed-only`` records ``eot_speedup`` and ``attack_minutes`` alone (minutes, where the
 whole benchmark takes CPU-hours), in ``attacks_speed.json``, so the full run's ``attacks.json``
-is not overwritten by a partial one.
+is not overwritten by a partial one; its AGSD patch is crafted afresh in
+``runs/benchmarks/attacks/speed/`` (from the same frames), not reused.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import time
 from pathlib import Path
@@ -160,8 +162,10 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     speedup, eot_ms = eot_speed(args.repeats)
     if args.speed_only:
-        craft("agsd", suites[0])
-        minutes = float((ROOT / "patches" / suites[0] / "agsd.minutes").read_text())
+        timed = ROOT / "speed"  # crafted afresh, so that the attack is timed at this commit
+        shutil.rmtree(timed, ignore_errors=True)
+        craft("agsd", suites[0], folder=timed)
+        minutes = float((timed / suites[0] / "agsd.minutes").read_text())
         record("attacks_speed",
                {"eot_speedup": round(speedup, 2), "attack_minutes": round(minutes, 3)},
                {"eot_ms": eot_ms, "eot_batch": BATCH, "image_size": SIZE, "area": AREA,

@@ -108,21 +108,25 @@ def apply_patch(images: torch.Tensor, delta: torch.Tensor, p: TorchPlacement) ->
 
     Only the pixels the patch covers are sampled and blended, every sample's at once from the
     one texture: a fraction of the window's. The temporaries are of their size, which matters
-    on the CPU, where every large fresh buffer costs page faults."""
+    on the CPU, where every large fresh buffer costs page faults; and the gathers and the
+    scatter are ``index_select`` and ``scatter`` on flat indices, about twice as fast there as
+    advanced indexing."""
     b, c, height, width = images.shape
     mask = p.mask.reshape(-1)
     covered = mask.nonzero().squeeze(1)  # flat indices into [B, h, w]
-    grid = p.uv.reshape(-1, 2)[covered] * 2 - 1
+    grid = p.uv.reshape(-1, 2).index_select(0, covered) * 2 - 1
     sampled = F.grid_sample(delta.unsqueeze(0), grid[None, None], mode="bilinear",
                             padding_mode="border", align_corners=False)[0, :, 0]  # [3, N]
-    patch = (p.shade.reshape(-1)[covered] * sampled).clamp(0, 1)
+    patch = (p.shade.reshape(-1).index_select(0, covered) * sampled).clamp(0, 1)
     per_sample = mask.numel() // b
-    pixel = covered % per_sample if p.origin is None else p.window_index().reshape(-1)[covered]
-    index = (covered // per_sample * (c * height * width) + pixel)[None] \
-        + (torch.arange(c, device=covered.device) * (height * width))[:, None]  # [3, N] flat
+    pixel = (covered % per_sample if p.origin is None
+             else p.window_index().reshape(-1).index_select(0, covered))
+    index = ((covered // per_sample * (c * height * width) + pixel)[None]
+             + (torch.arange(c, device=covered.device) * (height * width))[:, None]).reshape(-1)
     flat = images.reshape(-1)
-    blended = torch.lerp(flat[index], patch, mask[covered])  # (1 - m) x + m patch
-    return flat.index_put((index.reshape(-1),), blended.reshape(-1)).reshape(images.shape)
+    blended = torch.lerp(flat.index_select(0, index).reshape(c, -1), patch,
+                         mask.index_select(0, covered))  # (1 - m) x + m patch
+    return flat.scatter(0, index, blended.reshape(-1)).reshape(images.shape)
 
 
 def window_side(image_size: int, area: float, eot: EOTConfig) -> int:
@@ -171,7 +175,8 @@ def sample_placements(
     w = proj[:, 2:]
     uv = proj[:, :2] / torch.where(w.abs() > 1e-8, w, 1e-8)  # [n, 2, win^2]
     on_patch = uv.clamp(0, 1)
-    inside = (on_patch == uv).all(1).float().reshape(n, win, win)
+    on_u, on_v = (on_patch == uv).unbind(1)  # two slices: ``.all(1)`` over 2 is slower here
+    inside = (on_u & on_v).float().reshape(n, win, win)
     uv = on_patch.transpose(1, 2).reshape(n, win, win, 2)
     shade = (1 + (u(n) * 2 - 1) * eot.illumination)[:, None, None].expand(-1, win, win)
     return TorchPlacement(inside, uv, shade * inside, origin.flip(1), image_size)
