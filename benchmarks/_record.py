@@ -18,6 +18,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
     [str(SRC), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
 
 import vlarmor  # noqa: E402
+from vlarmor.allocator import SETTINGS as ALLOCATOR  # noqa: E402
 from vlarmor.runinfo import code_dirty, git_output, sgemm_gflops  # noqa: E402
 
 if not Path(vlarmor.__file__).resolve().is_relative_to(SRC):
@@ -36,7 +37,8 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "gpu": None, "python": platform.python_version()}
+    info = {"cpu": cpu, "cores": os.cpu_count(), "gpu": None, "python": platform.python_version(),
+            "allocator": dict(ALLOCATOR)}
     for name in ("torch", "numpy", "numba"):
         try:
             info[name] = __import__(name).__version__

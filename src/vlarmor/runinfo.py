@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import vlarmor
+from vlarmor.allocator import SETTINGS as ALLOCATOR
 
 ROOT = Path(__file__).resolve().parents[2]
 # what a run or a benchmark executes: result files and documentation elsewhere do not count
@@ -61,5 +62,6 @@ def run_record() -> dict:
         "dirty": code_dirty(),
         "versions": versions,
         "machine": platform.platform(),
+        "allocator": dict(ALLOCATOR),  # glibc's settings at import (vlarmor.allocator)
         "started": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
