@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import ctypes
+import os
 import platform
 import resource
+import subprocess
 import sys
 
 import pytest
@@ -44,3 +46,10 @@ def test_freed_blocks_of_a_few_mb_are_reused_without_page_faults() -> None:
     # back to the kernel each round: its 3,000 pages fault again in the next
     pages = blocks * size // 4096
     assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < rounds * pages / 10
+
+
+def test_the_environment_can_leave_glibc_defaults() -> None:
+    code = "from vlarmor import allocator; print(allocator.SETTINGS)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "VLARMOR_KEEP_FREED_MEMORY": "0"})
+    assert out.stdout.strip() == "{}"

@@ -7,13 +7,16 @@ attention maps, patched frames) every time, so each step touches fresh pages: on
 of this project, about 30,000 page faults per batched ``tiny-ar`` decode at 50 environments
 and a quarter of its time. Served from a heap that is not trimmed, the same blocks are reused,
 with no fault. The cost: freed memory, up to ``TRIM_THRESHOLD`` at the heap's top, stays with
-the process instead of going back to the kernel.
+the process instead of going back to the kernel. ``VLARMOR_KEEP_FREED_MEMORY=0`` in the
+environment leaves glibc's defaults (for a host process that tunes its own allocator, and to
+measure the difference: ``benchmarks/allocator.py``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 
 # mallopt's parameters (malloc.h)
@@ -27,8 +30,10 @@ SETTINGS: dict[str, int] = {}
 
 def keep_freed_memory() -> dict[str, int]:
     """Serve blocks up to 32 MB from the heap and trim it only past 1 GB (glibc only; a
-    no-op elsewhere). Returns the settings that took effect."""
-    if SETTINGS or not sys.platform.startswith("linux"):
+    no-op elsewhere, and where ``VLARMOR_KEEP_FREED_MEMORY=0``). Returns the settings that
+    took effect."""
+    if (SETTINGS or not sys.platform.startswith("linux")
+            or os.environ.get("VLARMOR_KEEP_FREED_MEMORY") == "0"):
         return SETTINGS
     name = ctypes.util.find_library("c")
     try:
