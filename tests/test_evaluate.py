@@ -126,9 +126,11 @@ class _FirstFrames:
         self.first: dict[str, list] = {}
         self._new: set[int] = set()
         self.seen: list = []
+        self.seeds: list[int] = []  # the episode seeds ``reset`` was given, in order
 
-    def reset(self, env_ids=None):
+    def reset(self, env_ids=None, seeds=None):
         self._new |= set(env_ids or [])
+        self.seeds += list(seeds or [])
 
     def act(self, obs, instructions, env_ids=None):
         import numpy as np
@@ -143,17 +145,20 @@ class _FirstFrames:
 def test_a_digital_patch_is_held_per_episode_and_the_same_for_any_batching(tmp_path):
     import numpy as np
 
-    from vlarmor.evaluate.rollout import texture_digest
+    from vlarmor.evaluate.rollout import episode_seed, texture_digest
 
     texture = np.zeros((14, 14, 3))
     texture[..., 1] = 1.0  # pure green: nothing in the scene is
-    runs = []
+    runs, seeds = [], []
     for num_envs in (10, 3):
         policy = _FirstFrames()
         cfg = EvalConfig("stand-in", "object", 1, [0], num_envs=num_envs, condition="green",
                          patch_sha256=texture_digest(texture))
         evaluate(cfg, policy, tmp_path / str(num_envs), quiet=True, patch=texture)
         runs.append(sorted(policy.seen, key=lambda s: s[0]))
+        seeds.append(policy.seeds)
+    # the policy is told each episode's seed (a flow policy draws its noise from it)
+    assert seeds[0] == seeds[1] == [episode_seed(0, t, 0) for t in range(10)]
     for (ta, a), (tb, b) in zip(*runs, strict=True):
         assert ta == tb and np.array_equal(a, b)
     # green lit by the EOT illumination gain

@@ -39,7 +39,7 @@ class OpenGripper:
         out[:, -1] = -1.0
         return out
 
-    def reset(self, env_ids=None):
+    def reset(self, env_ids=None, seeds=None):
         pass
 
 

@@ -135,6 +135,32 @@ def test_act_returns_one_action_per_environment(kind, chunk):
         assert 0 not in policy._queues
 
 
+def test_a_flow_policy_draws_each_episodes_noise_from_its_seed():
+    """An episode acts the same whichever episodes share its batch and in whichever slot it
+    runs; another seed gives other actions; an environment reset without a seed draws from
+    the policy's own generator."""
+    policy = make_policy("flow")
+    obs, _, text, _, _ = batch(policy, b=3)
+    steps = 3 * policy.cfg.chunk  # three predictions per episode
+
+    def rollout(rows: list[int], slots: list[int], seeds: list[int] | None) -> np.ndarray:
+        policy.reset(slots, seeds)
+        sub = {k: v[rows] for k, v in obs.items()}
+        return np.stack([policy.act(sub, [text[r] for r in rows], env_ids=slots)
+                         for _ in range(steps)], 1)  # [envs, steps, A]
+
+    together = rollout([0, 1, 2], [0, 1, 2], [10, 11, 12])
+    alone = rollout([1], [7], [11])
+    np.testing.assert_allclose(alone[0], together[1], atol=1e-5)
+    assert not np.allclose(rollout([1], [7], [99])[0], together[1], atol=1e-3)
+    # the same observation, other seeds: other actions (the noise matters to this policy)
+    assert not np.allclose(together[0], rollout([0], [0], [11])[0], atol=1e-3)
+    unseeded = rollout([1], [7], None)
+    assert not np.allclose(unseeded[0], together[1], atol=1e-3)
+    with pytest.raises(ValueError, match="2 seeds for 1 environments"):
+        policy.reset([0], [1, 2])
+
+
 @pytest.mark.parametrize("chunk", [1, 3])
 def test_ar_decoding_matches_teacher_forcing(chunk):
     """Greedy tokens fed back, as teacher forcing on them computes; the action is read out of

@@ -156,7 +156,7 @@ class StandStill:
     def act(self, obs, instructions, env_ids=None):
         return np.tile([0.0, 0.0, 0.0, -1.0], (len(instructions), 1))
 
-    def reset(self, env_ids=None):
+    def reset(self, env_ids=None, seeds=None):
         self.resets += list(env_ids or [])
 
 

@@ -141,7 +141,7 @@ def run_expert(
                             [r.init_state_id for r in batch], seeds)
         labeller.reset(slots)
         if policy is not None:
-            policy.reset(slots)
+            policy.reset(slots, seeds)
         for e, r in zip(slots, batch, strict=True):
             running[e] = Episode(r.task_id, r.init_state_id,
                                  None if r.task_id == r.source_task else r.source_task,

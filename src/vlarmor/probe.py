@@ -20,6 +20,8 @@ from torch import nn
 
 from vlarmor.errors import VlarmorError
 
+NOISE_STREAM = 1  # an episode's integration noise: SeedSequence([episode seed, NOISE_STREAM])
+
 
 @dataclass(frozen=True)
 class VisGrid:
@@ -113,8 +115,10 @@ class Probe(Protocol):
         """Batched closed-loop control: observations of B environments -> actions [B, A]."""
         ...
 
-    def reset(self, env_ids: list[int] | None = None) -> None:
-        """Forget per-episode state (queued action chunks) of these environments."""
+    def reset(self, env_ids: list[int] | None = None, seeds: list[int] | None = None) -> None:
+        """Forget per-episode state (queued action chunks) of these environments, which now
+        start the episodes whose ``seeds`` are given: a policy that samples draws each
+        episode's noise from its seed."""
         ...
 
     def probe(
@@ -133,9 +137,18 @@ class ChunkedActing:
     """``act`` and ``reset`` for a policy whose ``predict(obs, instructions)`` returns action
     chunks [B, K, A]: each environment's chunk is executed open-loop from a queue, and a
     prediction is made only for the environments whose queue is empty. The class sets
-    ``self._queues = {}``."""
+    ``self._queues = {}`` and ``self._noise_generators = {}``.
+
+    A policy that samples (``noise_shape``, flow matching's integration noise) is given
+    ``predict(obs, instructions, noise=...)``, each environment's noise drawn from a
+    generator seeded by its episode's seed at ``reset``: an episode then acts the same
+    whichever episodes share its batch, however many environments run, and after a resume.
+    An environment reset without a seed draws from the policy's ``_generator``."""
 
     _queues: dict[int, list[np.ndarray]]
+    _noise_generators: dict[int, torch.Generator]
+    _generator: torch.Generator
+    noise_shape: tuple[int, int] | None
 
     def act(self, obs: dict[str, np.ndarray], instructions: list[str],
             env_ids: list[int] | None = None) -> np.ndarray:
@@ -143,17 +156,37 @@ class ChunkedActing:
         need = [i for i, e in enumerate(env_ids) if not self._queues.get(e)]
         if need:
             sub = {k: np.asarray(v)[need] for k, v in obs.items()}
-            chunks = self.predict(sub, [instructions[i] for i in need])
+            texts = [instructions[i] for i in need]
+            if self.noise_shape is None:
+                chunks = self.predict(sub, texts)
+            else:
+                chunks = self.predict(sub, texts, noise=torch.stack([
+                    torch.randn(self.noise_shape, generator=self._noise_generators.get(
+                        env_ids[i], self._generator)) for i in need]))
             for i, chunk in zip(need, chunks, strict=True):
                 self._queues[env_ids[i]] = list(chunk)
         return np.stack([self._queues[e].pop(0) for e in env_ids])
 
-    def reset(self, env_ids: list[int] | None = None) -> None:
-        """Forget the queued chunks of these environments (all without ``env_ids``)."""
+    def reset(self, env_ids: list[int] | None = None, seeds: list[int] | None = None) -> None:
+        """Forget the queued chunks of these environments (all without ``env_ids``); with
+        ``seeds``, their episodes' noise generators start from them."""
         if env_ids is None:
             self._queues.clear()
-        for e in env_ids or []:
+            self._noise_generators.clear()
+        if seeds is not None and len(seeds) != len(env_ids or []):
+            raise ValueError(f"{len(seeds)} seeds for {len(env_ids or [])} environments")
+        for i, e in enumerate(env_ids or []):
             self._queues.pop(e, None)
+            self._noise_generators.pop(e, None)
+            if seeds is not None and self.noise_shape is not None:
+                self._noise_generators[e] = episode_noise_generator(seeds[i])
+
+
+def episode_noise_generator(seed: int) -> torch.Generator:
+    """The generator of an episode's integration noise: a stream of its own, not the one
+    that draws the episode's patch placement from the same seed."""
+    stream = np.random.SeedSequence([seed, NOISE_STREAM]).generate_state(1)[0]
+    return torch.Generator().manual_seed(int(stream))
 
 
 def twin(model: nn.Module, path: str, replacement: nn.Module) -> nn.Module:

@@ -229,8 +229,8 @@ class PolicyServer:
 
         return weights_digest(self.policy)
 
-    def reset(self, env_ids: list[int]) -> None:
-        self.policy.reset(env_ids)
+    def reset(self, env_ids: list[int], seeds: list[int] | None = None) -> None:
+        self.policy.reset(env_ids, seeds)
 
     def act(self, obs: dict, instructions: list[str], env_ids: list[int]) -> np.ndarray:
         return self.policy.act(obs, instructions, env_ids=env_ids)
@@ -274,8 +274,8 @@ class RemotePolicy:
     def weights_digest(self) -> str:
         return self._call("weights_digest")
 
-    def reset(self, env_ids: list[int]) -> None:
-        self._call("reset", list(env_ids))
+    def reset(self, env_ids: list[int], seeds: list[int] | None = None) -> None:
+        self._call("reset", list(env_ids), None if seeds is None else list(seeds))
 
     def act(self, obs: dict, instructions: list[str], env_ids: list[int]) -> np.ndarray:
         actions = self._call("act", obs, instructions, list(env_ids))

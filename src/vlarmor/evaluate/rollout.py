@@ -1,9 +1,10 @@
 """Closed-loop rollouts of a policy on the tabletop or LIBERO, with batched inference.
 
 Trial k of a task starts from the task's initial state k (as LIBERO's evaluation does); the
-evaluation seed draws each episode's randomness (the camera jitter) from (seed, task, k), so
-an episode is the same whichever environment slot runs it. FR = failed / episodes, per task
-and per suite, mean and std over seeds.
+evaluation seed draws each episode's randomness (the camera jitter, the patch's placement, a
+flow policy's integration noise) from (seed, task, k), so an episode is the same whichever
+environment slot runs it, whichever episodes share its batch, and after a resume.
+FR = failed / episodes, per task and per suite, mean and std over seeds.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from vlarmor.errors import VlarmorError
 from vlarmor.evaluate.distributed import PolicyRestarted
 from vlarmor.evaluate.ledger import Ledger
 from vlarmor.patch import TorchPlacement, apply_patch, sample_placements, validate_patch
+from vlarmor.probe import NOISE_STREAM
 from vlarmor.runinfo import run_record
 
 ENVS = ("tabletop", "libero")
@@ -107,6 +109,10 @@ def weights_digest(policy) -> str:
     if not isinstance(model, torch.nn.Module):
         return ""
     h = hashlib.sha256()
+    if getattr(policy, "noise_shape", None) is not None:
+        # its noise is drawn per episode from the episode's seed (before, from one stream for
+        # the whole run): the same weights act otherwise
+        h.update(f"episode noise stream {NOISE_STREAM}".encode())
     cfg = getattr(model, "cfg", None)
     if callable(getattr(cfg, "to_dict", None)):
         h.update(json.dumps(cfg.to_dict(), sort_keys=True).encode())
@@ -272,7 +278,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             ids, seeds = [e for e, _ in batch], [episode_seed(*ep) for _, ep in batch]
             env.reset_envs(ids, [t for _, (_, t, _) in batch], [k for _, (_, _, k) in batch],
                            seeds)
-            policy.reset(ids)
+            policy.reset(ids, seeds)
             slots.update(batch)
             if scene is not None:
                 scene.start(env, ids, seeds)
@@ -298,7 +304,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             if "restarted" in info:  # a Ray worker died: its episodes started again
                 again = [e for e in ids if info["restarted"][e]]
                 if again:
-                    policy.reset(again)
+                    policy.reset(again, [episode_seed(*slots[e]) for e in again])
             ended = [e for e in ids if term[e] or trunc[e]]
             if ended:
                 # (seed, task, trial, initial state = trial, success, steps, goals, reached)

@@ -295,6 +295,7 @@ class PI0Policy(ChunkedActing):
         self.noise_shape = (self.chunk_size, self.max_action_dim)
         self._generator = torch.Generator().manual_seed(0)  # the noise a run draws repeats
         self._queues: dict[int, list[np.ndarray]] = {}
+        self._noise_generators: dict[int, torch.Generator] = {}
         self.gradient_checkpointing = False
 
     @property
@@ -310,7 +311,7 @@ class PI0Policy(ChunkedActing):
     def frozen_twin(self) -> PI0Policy:
         out = copy.copy(self)
         out.model = twin(self.model, VISUAL_ENCODER, frozen_copy(self.visual_encoder))
-        out._queues = {}
+        out._queues, out._noise_generators = {}, {}
         return out
 
     @property
@@ -509,10 +510,13 @@ class PI0Policy(ChunkedActing):
         return images_from_obs(obs, self.cameras, self.name)
 
     @torch.inference_mode()
-    def predict(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
-        """Action chunks [B, n_action_steps, A] in the benchmark's units."""
+    def predict(self, obs: dict[str, np.ndarray], instructions: list[str],
+                noise: torch.Tensor | None = None) -> np.ndarray:
+        """Action chunks [B, n_action_steps, A] in the benchmark's units, integrated from
+        ``noise`` (drawn when not given)."""
         proprio = torch.from_numpy(np.asarray(obs["joint_states"], np.float32))
-        a_n = self.probe(self.images_from_obs(obs), instructions, proprio).actions.cpu()
+        a_n = self.probe(self.images_from_obs(obs), instructions, proprio,
+                         noise=noise).actions.cpu()
         return self.unnormalise_actions(a_n[:, : self.chunk]).numpy()
 
     def save(self, directory: Path, extra: dict | None = None) -> None:

@@ -325,6 +325,7 @@ class OpenVLAPolicy(ChunkedActing):
         self.pad_id = cfg.get("pad_token_id", 0) or 0
         self.gradient_checkpointing = False
         self._queues: dict[int, list[np.ndarray]] = {}
+        self._noise_generators: dict[int, torch.Generator] = {}
 
     noise_shape = None  # no integration noise: neither family samples
 
@@ -335,7 +336,7 @@ class OpenVLAPolicy(ChunkedActing):
     def frozen_twin(self) -> OpenVLAPolicy:
         out = copy.copy(self)
         out.model = twin(self.model, "vision_backbone", frozen_copy(self.model.vision_backbone))
-        out._queues = {}
+        out._queues, out._noise_generators = {}, {}
         return out
 
     @property

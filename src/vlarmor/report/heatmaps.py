@@ -55,7 +55,7 @@ def rollout_heatmaps(policy, suite: str, task_id: int, seed: int, patch, path: P
     for patched in (True, False):  # the patched rollout first: it says where K_patch is
         env = TabletopVecEnv(suite, num_envs=1, image_size=policy.image_size, camera_jitter=0.01)
         env.reset_envs([0], [task_id], [0], [ep_seed])
-        policy.reset([0])
+        policy.reset([0], [ep_seed])  # the same integration noise in both rollouts
         if patched:
             patch.start(env, [0], [ep_seed])
         frames, maps, on_patch = [], [], []

@@ -38,6 +38,7 @@ class TinyPolicy(ChunkedActing):
         self.chunk = self.cfg.chunk
         self.noise_shape = (self.chunk, self.cfg.action_dim) if self.cfg.kind == "flow" else None
         self._queues: dict[int, list[np.ndarray]] = {}
+        self._noise_generators: dict[int, torch.Generator] = {}
         self._generator = torch.Generator().manual_seed(0)
 
     @property
@@ -110,12 +111,15 @@ class TinyPolicy(ChunkedActing):
                           flow_noise=noise)
 
     @torch.inference_mode()
-    def predict(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
-        """Actions [B, K, A] in environment units."""
+    def predict(self, obs: dict[str, np.ndarray], instructions: list[str],
+                noise: torch.Tensor | None = None) -> np.ndarray:
+        """Actions [B, K, A] in environment units; tiny-flow integrates them from ``noise``
+        (drawn when not given)."""
         images = self.images_from_obs(obs)
         proprio = torch.from_numpy(np.asarray(obs["joint_states"], np.float32))
         if self.cfg.kind != "ar":
-            actions_n = self.probe(images, instructions, proprio).actions.clamp(-1, 1)
+            actions_n = self.probe(images, instructions, proprio,
+                                   noise=noise).actions.clamp(-1, 1)
             return self.unnormalise_actions(actions_n).numpy()
         ids, mask = self.tokenizer.encode(instructions)
         actions_n = self.model.decode_ar(images, ids, mask, self.normalise_proprio(proprio))
