@@ -15,7 +15,6 @@ measure the difference: ``benchmarks/allocator.py``).
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 
@@ -35,11 +34,10 @@ def keep_freed_memory() -> dict[str, int]:
     if (SETTINGS or not sys.platform.startswith("linux")
             or os.environ.get("VLARMOR_KEEP_FREED_MEMORY") == "0"):
         return SETTINGS
-    name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, TypeError, AttributeError):  # no libc found, or not glibc (musl)
+        # the process's own symbols, libc's among them (find_library would run ldconfig)
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # no mallopt: not glibc
         return SETTINGS
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     # both, or neither: a fixed mmap threshold alone or a high trim threshold alone each
