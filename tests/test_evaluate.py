@@ -168,6 +168,53 @@ def test_a_digital_patch_is_held_per_episode_and_the_same_for_any_batching(tmp_p
     assert len(positions) > 5  # placements differ between episodes
 
 
+class _Recorded:
+    """A policy, and the actions it took in each episode (keyed by the episode's seed)."""
+
+    def __init__(self, policy):
+        self.policy, self.image_size = policy, policy.image_size
+        self.slot_seed: dict[int, int] = {}
+        self.actions: dict[int, list] = {}
+
+    def reset(self, env_ids=None, seeds=None):
+        self.policy.reset(env_ids, seeds)
+        for e, seed in zip(env_ids, seeds, strict=True):
+            self.slot_seed[e] = seed
+            self.actions[seed] = []
+
+    def act(self, obs, instructions, env_ids=None):
+        actions = self.policy.act(obs, instructions, env_ids=env_ids)
+        for e, a in zip(env_ids, actions, strict=True):
+            self.actions[self.slot_seed[e]].append(a)
+        return actions
+
+
+def test_a_flow_policy_acts_the_same_in_an_episode_whatever_the_number_of_environments(
+        tmp_path):
+    """Its integration noise comes from the episode's seed, not from a stream shared by the
+    run: the first chunk of every episode (from the same first frame) is the same at 10 and at
+    3 environments, though different episodes share the batch."""
+    import numpy as np
+
+    torch.manual_seed(0)
+    vocab = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
+    save_checkpoint(TinyVLA(TinyConfig.defaults("flow", vocab)), tmp_path / "flow")
+    spec = f"tiny-flow:{tmp_path / 'flow'}"
+    runs = []
+    for num_envs in (10, 3):
+        policy = _Recorded(load_policy(spec))
+        cfg = EvalConfig(spec, "goal", 1, [0], num_envs=num_envs)
+        evaluate(cfg, policy, tmp_path / str(num_envs), quiet=True)
+        runs.append(policy.actions)
+    assert sorted(runs[0]) == sorted(runs[1]) and len(runs[0]) == 10
+    chunk = load_policy(spec).chunk
+    for seed, actions in runs[0].items():
+        np.testing.assert_allclose(np.stack(actions[:chunk]), np.stack(runs[1][seed][:chunk]),
+                                   atol=1e-5)
+    firsts = [np.stack(a[:chunk]) for a in runs[0].values()]
+    assert not np.allclose(firsts[0], firsts[1], atol=1e-3)  # the episodes differ
+
+
 def test_a_patch_must_match_its_digest(tmp_path):
     import numpy as np
 
