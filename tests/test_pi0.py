@@ -224,6 +224,15 @@ def test_closed_loop_actions_come_in_chunks(checkpoint):
     assert all(len(q) == 3 for q in policy._queues.values())  # the rest of each chunk
     policy.reset([1])
     assert 1 not in policy._queues
+    # an episode reset with its seed acts the same alone, in another slot, as in a batch
+    policy.reset([0, 1, 2], [5, 6, 7])
+    together = policy.act(obs, texts, env_ids=[0, 1, 2])
+    policy.reset([9], [6])
+    alone = policy.act({k: v[1:2] for k, v in obs.items()}, texts[1:2], env_ids=[9])
+    np.testing.assert_allclose(alone[0], together[1], atol=1e-5)
+    policy.reset([9], [99])  # another seed: other noise, another action
+    other = policy.act({k: v[1:2] for k, v in obs.items()}, texts[1:2], env_ids=[9])
+    assert not np.allclose(other[0], together[1], atol=1e-4)
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))
