@@ -132,6 +132,21 @@ def test_heatmaps_of_a_clean_and_a_patched_rollout(checkpoints, tmp_path):
         assert max(patched) > 0.0
 
 
+def test_evaluate_heatmaps_draws_only_the_tasks_asked_for(checkpoints, tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from vlarmor.cli import main
+
+    png = tmp_path / "patch.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (14, 14, 3), np.uint8)).save(png)
+    out = tmp_path / "run"
+    assert main(["evaluate", "--policy", f"tiny-ar:{checkpoints['ar']}", "--suite", "goal",
+                 "--episodes-per-task", "1", "--seeds", "0", "--tasks", "3", "--patch", str(png),
+                 "--heatmaps", "--out", str(out)]) == 0
+    assert sorted(p.name for p in (out / "heatmaps").glob("*.png")) == ["task3.png"]
+
+
 def test_printability_terms_and_only_the_patch_gets_gradients(demos, checkpoints, tmp_path):
     from vlarmor.policies import load_policy
 

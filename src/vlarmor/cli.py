@@ -284,7 +284,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 def _heatmaps(policy, cfg, texture: np.ndarray, run_dir: Path, tasks: int = 10) -> None:
-    """Fig. 5 for the first episode of the first ``tasks`` tasks, clean and patched."""
+    """Fig. 5 for the first episode of the first ``tasks`` tasks (of ``--tasks`` where given),
+    clean and patched."""
     from vlarmor.envs.tabletop import suite_tasks
     from vlarmor.evaluate.rollout import scene_patch
     from vlarmor.report.heatmaps import rollout_heatmaps
@@ -293,7 +294,9 @@ def _heatmaps(policy, cfg, texture: np.ndarray, run_dir: Path, tasks: int = 10) 
     folder.mkdir(parents=True, exist_ok=True)
     patch = scene_patch(texture, cfg.placement, policy.image_size, cfg.side_cm)
     masses = {}
-    for task in suite_tasks(cfg.suite)[:tasks]:
+    chosen = [t for t in suite_tasks(cfg.suite)
+              if cfg.task_ids is None or t.task_id in cfg.task_ids]
+    for task in chosen[:tasks]:
         path = folder / f"task{task.task_id}.png"
         masses[str(task.task_id)] = rollout_heatmaps(policy, cfg.suite, task.task_id,
                                                      cfg.seeds[0], patch, path)
