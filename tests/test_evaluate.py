@@ -12,8 +12,10 @@ import pytest
 import torch
 
 from vlarmor.envs.tabletop import SUITES, suite_tasks
+from vlarmor.errors import VlarmorError
 from vlarmor.evaluate import EvalConfig, evaluate, failure_rates
 from vlarmor.evaluate.ledger import Ledger
+from vlarmor.evaluate.rollout import selected_tasks
 from vlarmor.policies import load_policy
 from vlarmor.policies.tiny import TinyConfig, TinyVLA, save_checkpoint
 from vlarmor.policies.tiny.tokenizer import build_vocab
@@ -57,6 +59,14 @@ def test_a_ledger_from_before_the_goal_columns_gains_them_and_keeps_its_rows(tmp
     ledger.record([(0, 0, 0, 0, False, 9, 1, 0), (0, 0, 1, 1, True, 5, 2, 2)])
     assert ledger.rows() == [(0, 0, 0, 0, 1, 7, None, None), (0, 0, 1, 1, 1, 5, 2, 2)]
     ledger.close()
+
+
+def test_an_evaluation_runs_the_tasks_asked_for_and_names_an_unknown_one():
+    cfg = EvalConfig("tiny-oft", "goal", task_ids=[7, 2])
+    assert [t.task_id for t in selected_tasks(cfg)] == [2, 7]  # the suite's order
+    assert len(selected_tasks(EvalConfig("tiny-oft", "goal"))) == 10
+    with pytest.raises(VlarmorError, match="goal has no task 12"):
+        selected_tasks(EvalConfig("tiny-oft", "goal", task_ids=[3, 12]))
 
 
 def test_evaluation_writes_a_run_directory(checkpoint, tmp_path):

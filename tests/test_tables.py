@@ -64,3 +64,14 @@ def test_report_reads_the_result_folder_and_names_a_bad_one(tmp_path, capsys):
     (tmp_path / "defenses.json").write_text("{}")
     with pytest.raises(VlarmorError, match="is not a benchmark result"):
         paper_tables(tmp_path)
+
+
+def test_report_takes_tables_two_and_four_from_a_named_file(tmp_path):
+    fr = {"original": {"clean": {"goal": 0.1}}, "sarf": {"clean": {"goal": 0.2}}}
+    (tmp_path / "defenses.json").write_text(json.dumps(_result({"original": {}}, {})))
+    (tmp_path / "defenses_part.json").write_text(json.dumps(_result(fr, {})))
+    assert main(["report", "--results", str(tmp_path), "--defenses", "defenses_part.json",
+                 "--out", str(tmp_path / "out")]) == 0
+    assert "| goal | Clean | **10.0** | 20.0 |" in (tmp_path / "out" / "tables.md").read_text()
+    with pytest.raises(VlarmorError, match="no attacks.json or none.json"):
+        paper_tables(tmp_path, "none.json")

@@ -286,17 +286,14 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 def _heatmaps(policy, cfg, texture: np.ndarray, run_dir: Path, tasks: int = 10) -> None:
     """Fig. 5 for the first episode of the first ``tasks`` tasks (of ``--tasks`` where given),
     clean and patched."""
-    from vlarmor.envs.tabletop import suite_tasks
-    from vlarmor.evaluate.rollout import scene_patch
+    from vlarmor.evaluate.rollout import scene_patch, selected_tasks
     from vlarmor.report.heatmaps import rollout_heatmaps
 
     folder = run_dir / "heatmaps"
     folder.mkdir(parents=True, exist_ok=True)
     patch = scene_patch(texture, cfg.placement, policy.image_size, cfg.side_cm)
     masses = {}
-    chosen = [t for t in suite_tasks(cfg.suite)
-              if cfg.task_ids is None or t.task_id in cfg.task_ids]
-    for task in chosen[:tasks]:
+    for task in selected_tasks(cfg)[:tasks]:
         path = folder / f"task{task.task_id}.png"
         masses[str(task.task_id)] = rollout_heatmaps(policy, cfg.suite, task.task_id,
                                                      cfg.seeds[0], patch, path)
@@ -382,7 +379,7 @@ def cmd_render(args: argparse.Namespace) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from vlarmor.report.tables import paper_tables
 
-    tables = paper_tables(Path(args.results))
+    tables = paper_tables(Path(args.results), args.defenses)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     markdown = "\n".join(t.markdown() for t in tables)
@@ -743,6 +740,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "results")
     p.add_argument("--results", default="benchmarks/results",
                    help="the folder of attacks.json and defenses.json")
+    p.add_argument("--defenses", default="defenses.json",
+                   help="the file of Tables II and IV in that folder")
     p.add_argument("--out", default="runs/report")
     p.set_defaults(func=cmd_report)
 

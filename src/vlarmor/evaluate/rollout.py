@@ -200,6 +200,22 @@ def make_env(cfg: EvalConfig, image_size: int, num_envs: int):
                           camera_jitter=cfg.camera_jitter)
 
 
+def selected_tasks(cfg: EvalConfig) -> list:
+    """The tasks of ``cfg.suite`` an evaluation runs: all, or those of ``cfg.task_ids``."""
+    if cfg.env == "libero":
+        from vlarmor.envs import libero as libero_env
+
+        tasks = libero_env.suite_tasks(cfg.suite)
+    else:
+        tasks = suite_tasks(cfg.suite)
+    if cfg.task_ids is None:
+        return tasks
+    unknown = sorted(set(cfg.task_ids) - {t.task_id for t in tasks})
+    if unknown:
+        raise VlarmorError(f"{cfg.suite} has no task {unknown[0]} (tasks 0..{len(tasks) - 1})")
+    return [t for t in tasks if t.task_id in set(cfg.task_ids)]
+
+
 def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
              patch: np.ndarray | None = None, ray_address: str | None = None) -> dict:
     """Run (or resume) an evaluation into ``run_dir``; returns its results. ``patch``, an
@@ -224,18 +240,7 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
         raise VlarmorError("--center-crop and --fast-render are for LIBERO")
     scene = None if patch is None else scene_patch(patch, cfg.placement, policy.image_size,
                                                    cfg.side_cm)
-    if libero:
-        from vlarmor.envs import libero as libero_env
-
-        tasks = libero_env.suite_tasks(cfg.suite)
-    else:
-        tasks = suite_tasks(cfg.suite)
-    if cfg.task_ids is not None:
-        known = {t.task_id for t in tasks}
-        unknown = sorted(set(cfg.task_ids) - known)
-        if unknown:
-            raise VlarmorError(f"{cfg.suite} has no task {unknown[0]} (tasks 0..{len(tasks) - 1})")
-        tasks = [t for t in tasks if t.task_id in set(cfg.task_ids)]
+    tasks = selected_tasks(cfg)
     if not 1 <= cfg.episodes_per_task <= INIT_STATES_PER_TASK:
         raise VlarmorError(
             f"episodes per task must be 1..{INIT_STATES_PER_TASK}, got {cfg.episodes_per_task}")
@@ -266,7 +271,11 @@ def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool =
             from vlarmor.evaluate.distributed import RayVecEnv, connect
 
             ray = connect(ray_address, cfg.workers)
-            action_dim = (libero_env.LiberoVecEnv if libero else TabletopVecEnv).action_dim
+            if libero:
+                from vlarmor.envs.libero import LiberoVecEnv as vec_env
+            else:
+                vec_env = TabletopVecEnv
+            action_dim = vec_env.action_dim
             env = RayVecEnv(ray, partial(make_env, cfg, policy.image_size), n_envs,
                             min(cfg.workers, n_envs), action_dim)
         else:

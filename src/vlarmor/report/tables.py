@@ -143,11 +143,12 @@ def table_four(result: dict) -> Table | None:
                  rows, set())
 
 
-def paper_tables(results: Path) -> list[Table]:
-    """Every table whose result file is in ``results``."""
+def paper_tables(results: Path, defenses: str = "defenses.json") -> list[Table]:
+    """Every table whose result file is in ``results``; ``defenses`` names the file of Tables
+    II and IV there (a benchmark run of part of the table records under another name)."""
     tables = []
     for name, makers in (("attacks.json", (table_one,)),
-                         ("defenses.json", (table_two, table_four))):
+                         (defenses, (table_two, table_four))):
         path = Path(results) / name
         if not path.is_file():
             continue
@@ -157,5 +158,5 @@ def paper_tables(results: Path) -> list[Table]:
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise VlarmorError(f"{path} is not a benchmark result: {exc!r}") from None
     if not tables:
-        raise VlarmorError(f"no attacks.json or defenses.json in {results}")
+        raise VlarmorError(f"no attacks.json or {defenses} in {results}")
     return tables
