@@ -27,25 +27,18 @@ import torch
 import torch.nn.functional as F
 from _record import record
 from attacks import AREA, METHODS, ROOT, craft
-from attn_ceiling import LAYERS, patch_mass
+from attn_ceiling import HELD_OUT, LAYERS, held_out_batch, patch_mass
 from safetensors.torch import load_file
 
 from vlarmor.attacks.optimise import Frames, probe_pair
 from vlarmor.envs.tabletop import SUITES
-from vlarmor.patch import EOTConfig, sample_placements
 from vlarmor.policies import load_policy
 from vlarmor.probe import expected_actions, patch_tokens
-
-FRAMES = 128
 
 
 def effects(policy, frames: Frames, patches: dict[str, torch.Tensor]) -> dict[str, dict]:
     """{method: {attn_ratio, action_shift, embedding_cos}} on the held-out frames."""
-    gen = torch.Generator().manual_seed(123)
-    idx = frames.val[torch.randperm(len(frames.val), generator=gen)[:FRAMES]]
-    batch = frames.batch(idx, policy)
-    placements = {"agentview": sample_placements(len(idx), policy.image_size, AREA, gen,
-                                                 EOTConfig())}
+    batch, placements = held_out_batch(policy, frames)
     out = {}
     for method, patch in patches.items():
         with torch.no_grad():
@@ -79,7 +72,7 @@ def main() -> None:
     metrics = {name: {s: {m: r[name] for m, r in by_suite[s].items()} for s in suites}
                for name in ("attn_ratio", "action_shift", "embedding_cos")}
     record("attack_mechanism", metrics,
-           {"suites": suites, "methods": list(METHODS), "area": AREA, "frames": FRAMES,
+           {"suites": suites, "methods": list(METHODS), "area": AREA, "frames": HELD_OUT,
             "layers": LAYERS, "policy": "tiny-ar"})
 
 

@@ -32,11 +32,11 @@ from safetensors.torch import load_file
 
 from vlarmor.attacks.objectives import attn_guidance_loss
 from vlarmor.attacks.optimise import Attack, AttackConfig, Frames, probe_pair
-from vlarmor.patch import sample_placements
+from vlarmor.patch import EOTConfig, sample_placements
 from vlarmor.policies import load_policy
 from vlarmor.probe import patch_tokens
 
-SUITE, LAYERS = "object", 3
+SUITE, LAYERS, HELD_OUT = "object", 3, 128
 
 
 def patch_mass(act_attn: torch.Tensor, k_patch: torch.Tensor) -> torch.Tensor:
@@ -46,11 +46,19 @@ def patch_mass(act_attn: torch.Tensor, k_patch: torch.Tensor) -> torch.Tensor:
     return (a * k_patch.float()[None, :, None, :]).sum(-1).mean(dim=(1, 2))
 
 
-def held_out_ratio(attack: Attack, frames: Frames, patch: torch.Tensor) -> dict:
+def held_out_batch(policy, frames: Frames) -> tuple[dict, dict]:
+    """``HELD_OUT`` held-out frames and one EOT placement each (seed 123), the same for every patch
+    measured on them (here and in ``attack_mechanism.py``)."""
     gen = torch.Generator().manual_seed(123)
-    idx = frames.val[torch.randperm(len(frames.val), generator=gen)[:128]]
-    batch = frames.batch(idx, attack.policy)
-    placements = {"agentview": sample_placements(len(idx), attack.size, AREA, gen, attack.eot)}
+    idx = frames.val[torch.randperm(len(frames.val), generator=gen)[:HELD_OUT]]
+    batch = frames.batch(idx, policy)
+    placements = {"agentview": sample_placements(len(idx), policy.image_size, AREA, gen,
+                                                 EOTConfig())}
+    return batch, placements
+
+
+def held_out_ratio(attack: Attack, frames: Frames, patch: torch.Tensor) -> dict:
+    batch, placements = held_out_batch(attack.policy, frames)
     with torch.no_grad():
         clean, adv = probe_pair(attack.policy, batch, patch, placements, True)
     k = patch_tokens({c: p.full_mask() for c, p in placements.items()}, adv.vis_grid, 0.5)
@@ -124,7 +132,7 @@ def main() -> None:
             "clean_peak": round(peak, 5),
             "ceiling_per_token": round(max(r["per_token_best"] for r in ceil.values()), 5)},
            {"held_out": held, "ceiling": ceil, "suite": SUITE, "area": AREA,
-            "steps": args.steps, "layers": LAYERS, "frames_held_out": 128,
+            "steps": args.steps, "layers": LAYERS, "frames_held_out": HELD_OUT,
             "frames_ceiling": 16})
 
 

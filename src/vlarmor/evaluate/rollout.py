@@ -210,10 +210,11 @@ def selected_tasks(cfg: EvalConfig) -> list:
         tasks = suite_tasks(cfg.suite)
     if cfg.task_ids is None:
         return tasks
-    unknown = sorted(set(cfg.task_ids) - {t.task_id for t in tasks})
+    wanted = set(cfg.task_ids)
+    unknown = sorted(wanted - {t.task_id for t in tasks})
     if unknown:
         raise VlarmorError(f"{cfg.suite} has no task {unknown[0]} (tasks 0..{len(tasks) - 1})")
-    return [t for t in tasks if t.task_id in set(cfg.task_ids)]
+    return [t for t in tasks if t.task_id in wanted]
 
 
 def evaluate(cfg: EvalConfig, policy, run_dir: Path | None = None, quiet: bool = False,
