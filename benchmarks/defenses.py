@@ -77,7 +77,8 @@ def defended(name: str, suite: str) -> Path:
 
 def step_seconds(path: Path) -> float:
     meta = json.loads((path / "config.json").read_text())["defense"]
-    return 60 * meta["minutes_this_run"] / max(1, meta["steps"])
+    # records older than steps_this_run come from runs that were never resumed
+    return 60 * meta["minutes_this_run"] / max(1, meta.get("steps_this_run", meta["steps"]))
 
 
 def latency(policy_name: str, suite: str, repeats: int = 7) -> float:

@@ -1,6 +1,7 @@
 """Defense objectives against hand-computed values, and the teacher-student loop: only the
 visual encoder trains, the result loads as a policy, a killed run resumes exactly."""
 
+import json
 import math
 
 import pytest
@@ -130,6 +131,9 @@ def test_a_killed_defense_resumes_where_it_stopped(demos, tmp_path, monkeypatch)
     a = load_policy(f"tiny-ar:{whole}").model.state_dict()
     b = load_policy(f"tiny-ar:{resumed}").model.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # the resumed run's time is that of the one step it took, not of both
+    record = json.loads((resumed / "config.json").read_text())["defense"]
+    assert (record["steps"], record["steps_this_run"]) == (2, 1)
 
 
 def test_defend_bad_input_exits_2(tmp_path, capsys):

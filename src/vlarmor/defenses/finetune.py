@@ -268,15 +268,16 @@ class Defense:
                       f"{float(total.detach()):.4f} ({parts}; {self.attack} {attack_loss:.4f}) "
                       f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
         if dp.is_main:
-            self._write(pool, state, record, (time.time() - t0) / 60)
+            self._write(pool, state, record, (time.time() - t0) / 60, state["step"] - first)
         dp.barrier()
         return self.out
 
-    def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float
-               ) -> Path:
+    def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float,
+               steps_this_run: int) -> Path:
+        # a resumed run's minutes cover only the steps it took itself
         self.student.save(self.out, {"defense": {
             **record, "steps": state["step"], "minutes_this_run": round(minutes, 2),
-            "loss_curve": state["curve"]}})
+            "steps_this_run": steps_this_run, "loss_curve": state["curve"]}})
         return self.out
 
 
