@@ -13,9 +13,10 @@ those of ``benchmarks/attacks.py``.
   sarf-without-geo.
 - ``latency_ratio``: a defended policy's inference time over the original's (same batch).
 - ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step.
-- ``attn_mass_ratio_sarf``: {suite: ratio}, the action queries' attention mass on K_patch
-  under the adaptive AGSD patch over that on the same tokens without it, for SARF (the
-  original's is ``attn_mass_ratio`` in attacks.json).
+- ``attn_mass_ratio_sarf``: {suite: ratio}, SARF's action-query attention mass on K_patch
+  under its adaptive AGSD patch over the clean original's on the same tokens, the mean over
+  the steps of one rollout per task (the bar: within 2x). The placement, hence K_patch, is
+  drawn from the episode seed, the same for every patch.
 
 Everything lives in ``runs/benchmarks/defenses/`` and resumes.
 
@@ -123,7 +124,7 @@ def main() -> None:
     fr_std: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
     per_task: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
     policies: dict[str, dict[str, str]] = {n: {} for n in names}
-    ratio, mass, step_s = {}, {}, {}
+    ratio, ratio_own, mass, step_s = {}, {}, {}, {}
     ratio_original, mass_original = {}, {}
     for suite in suites:
         for name in names:
@@ -153,11 +154,15 @@ def main() -> None:
         if "sarf" in names and "agsd" in conditions:
             patch = craft("agsd", suite, policy=policies["sarf"][suite],
                           folder=ROOT / "patches" / "sarf")
-            ratio[suite], mass[suite] = attention_ratio(
+            ratio_own[suite], mass[suite] = attention_ratio(
                 suite, patch, policies["sarf"][suite], folder=ROOT / "heatmaps" / "sarf")
-            # the original under its own AGSD patch, measured the same way, for comparison
+            # the original's clean rollouts give the bar's denominator; its patched ones
+            # show what SARF is compared with
             ratio_original[suite], mass_original[suite] = attention_ratio(
                 suite, craft("agsd", suite), "tiny-ar", folder=ROOT / "heatmaps" / "original")
+            ratio[suite] = float(
+                np.mean([x for t in mass[suite].values() for x in t["patched"]])
+                / np.mean([x for t in mass_original[suite].values() for x in t["clean"]]))
     for name in names:
         for condition in conditions_of(name):
             fr[name][condition]["average"] = float(np.mean(
@@ -175,6 +180,8 @@ def main() -> None:
     record(args.record, metrics, {
         "per_task_fr": per_task,
         "attn_on_patch_tokens_per_step_sarf": mass,
+        # SARF under its patch over SARF's own clean rollouts
+        "attn_mass_ratio_sarf_over_own_clean": ratio_own,
         "attn_mass_ratio_original": ratio_original,
         "attn_on_patch_tokens_per_step_original": mass_original,
         "defense_step_seconds": {k: float(np.mean(v)) for k, v in step_s.items()},
