@@ -10,7 +10,8 @@ those of ``benchmarks/attacks.py``.
 
 - ``fr`` / ``fr_std``: {defense: {condition: {suite: mean, "average": mean}}}, defense in
   original, af, sarf, sarf-only-pcad, sarf-only-geo, sarf-without-feat, sarf-without-pcad,
-  sarf-without-geo.
+  sarf-without-geo, and sarf-mixed (not the paper's: SARF's pool patches trained by AGSD,
+  UADA, UPA and EDPA in turn).
 - ``latency_ratio``: a defended policy's inference time over the original's (same batch).
 - ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step.
 - ``attn_mass_ratio_sarf``: {suite: ratio}, SARF's action-query attention mass on K_patch
@@ -48,14 +49,16 @@ from vlarmor.envs.tabletop import SUITES, TabletopVecEnv
 from vlarmor.policies import load_policy
 
 ROOT = Path("runs/benchmarks/defenses")
-DEFENSES = {  # name: (method, --only, --without)
-    "af": ("af", None, None),
-    "sarf": ("sarf", None, None),
-    "sarf-only-pcad": ("sarf", "pcad", None),
-    "sarf-only-geo": ("sarf", "geo", None),
-    "sarf-without-feat": ("sarf", None, "feat"),
-    "sarf-without-pcad": ("sarf", None, "pcad"),
-    "sarf-without-geo": ("sarf", None, "geo"),
+DEFENSES = {  # name: (method, --only, --without, --attacks)
+    "af": ("af", None, None, None),
+    "sarf": ("sarf", None, None, None),
+    "sarf-only-pcad": ("sarf", "pcad", None, None),
+    "sarf-only-geo": ("sarf", "geo", None, None),
+    "sarf-without-feat": ("sarf", None, "feat", None),
+    "sarf-without-pcad": ("sarf", None, "pcad", None),
+    "sarf-without-geo": ("sarf", None, "geo", None),
+    # not the paper's: SARF whose pool patches take every attack of Table II in turn
+    "sarf-mixed": ("sarf", None, None, "agsd,uada,upa,edpa"),
 }
 CONDITIONS = ("clean", "random", "uada", "upa", "edpa", "agsd", "agsd-transfer")
 
@@ -69,9 +72,9 @@ def defended(name: str, suite: str) -> Path:
     if not demos.is_file():
         demos.parent.mkdir(parents=True, exist_ok=True)
         collect(suite, 5, demos, noise=0.1, camera_jitter=0.01)
-    method, only, without = DEFENSES[name]
+    method, only, without, attacks = DEFENSES[name]
     defend(DefenseConfig(method, "tiny-ar", [str(demos)], str(out), suite=suite, only=only,
-                         without=without))
+                         without=without, attacks=attacks))
     (out / "defend_state.safetensors").unlink()  # done: a later run reuses the checkpoint
     return out
 
@@ -118,7 +121,8 @@ def main() -> None:
         raise SystemExit(f"unknown defenses or conditions: {', '.join(unknown)}")
 
     def conditions_of(name: str) -> list[str]:
-        return ablation_conditions if name.startswith("sarf-") else conditions
+        is_ablation = name != "original" and (DEFENSES[name][1] or DEFENSES[name][2])
+        return ablation_conditions if is_ablation else conditions
 
     fr: dict = {n: {c: {} for c in conditions_of(n)} for n in names}
     fr_std: dict = {n: {c: {} for c in conditions_of(n)} for n in names}

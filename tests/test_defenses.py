@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from vlarmor.cli import main
 from vlarmor.defenses import finetune as finetune_module
@@ -98,6 +99,11 @@ def test_ablation_weights():
             DefenseConfig("sarf", "tiny-ar", [], "x", **bad)
     with pytest.raises(VlarmorError, match="unknown defense"):
         DefenseConfig("magic", "tiny-ar", [], "x")
+    assert DefenseConfig("af", "tiny-ar", [], "x").pool_attacks == ("edpa",)
+    with pytest.raises(VlarmorError, match="'agsd,magic'"):
+        DefenseConfig("sarf", "tiny-ar", [], "x", attacks="agsd,magic")
+    with pytest.raises(VlarmorError, match="a pool of as many"):
+        DefenseConfig("sarf", "tiny-ar", [], "x", attacks="agsd,uada,upa", pool=2)
 
 
 def _cfg(method, demos, out, **kw):
@@ -134,6 +140,20 @@ def test_a_killed_defense_resumes_where_it_stopped(demos, tmp_path, monkeypatch)
     # the resumed run's time is that of the one step it took, not of both
     record = json.loads((resumed / "config.json").read_text())["defense"]
     assert (record["steps"], record["steps_this_run"]) == (2, 1)
+
+
+def test_the_pool_patches_take_their_attacks_in_turn(demos, tmp_path):
+    out = defend(_cfg("sarf", demos, tmp_path / "mixed", attacks="agsd,edpa"))
+    assert json.loads((out / "config.json").read_text())["defense"]["attacks"] == [
+        "agsd", "edpa"]
+    pool = load_file(out / "defend_state.safetensors")
+    gen = torch.Generator().manual_seed(0)  # the pool's first draw (DefenseConfig.seed)
+    start = [torch.rand(pool["pool.0"].shape, generator=gen) for _ in range(2)]
+    # step 1 trained patch 1 by EDPA's signed steps of 2/255 (Adam's first step is lr-sized)
+    inside = (start[1] > 0.01) & (start[1] < 0.99)
+    step = (pool["pool.1"] - start[1])[inside].abs()
+    assert torch.allclose(step, torch.full_like(step, 2 / 255))
+    assert not torch.allclose((pool["pool.0"] - start[0]).abs().max(), torch.tensor(2 / 255))
 
 
 def test_defend_bad_input_exits_2(tmp_path, capsys):

@@ -180,7 +180,8 @@ def cmd_defend(args: argparse.Namespace) -> None:
         raise VlarmorError(f"defend one suite at a time, got {args.suite!r}")
     data = [d for arg in args.data or [] for d in arg.split(",") if d]
     cfg = DefenseConfig(args.method, args.policy, data, args.out, suite=args.suite,
-                        only=args.only, without=args.without, steps=args.steps,
+                        only=args.only, without=args.without, attacks=args.attacks,
+                        steps=args.steps,
                         batch_size=args.batch_size, lr=args.lr, area=args.area,
                         seed=args.seed, dtype=args.dtype,
                         gradient_checkpointing=args.gradient_checkpointing)
@@ -701,6 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="spatial, object, goal or long; --env libero: libero_object, ...")
     p.add_argument("--only", help="SARF ablation: pcad or geo alone")
     p.add_argument("--without", help="SARF ablation: leave out feat, pcad or geo")
+    p.add_argument("--attacks", help="the attacks the adversarial patches of the pool take in "
+                   "turn, of agsd, uada, upa, edpa (default: SARF agsd, AF edpa)")
     p.add_argument("--data", action="append",
                    help="demonstration HDF5 file(s) (default: the expert's, made once)")
     p.add_argument("--episodes-per-task", type=int, default=5,

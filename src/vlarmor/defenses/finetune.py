@@ -4,8 +4,9 @@ The teacher is the frozen clean policy on the clean frame; the student is the sa
 which only the visual encoder trains, on the patched frame. The two share every module but the
 encoder (the teacher holds a frozen copy of the clean one): a 7B backbone is held once. Every
 step alternates the two sides of the game: first each adversarial patch of a small pool in turn
-takes one step of the method's attack against the current student (SARF: AGSD with Adam; AF:
-EDPA's signed steps, as EDPA's adversarial fine-tuning does), then the encoder takes one step
+takes one step of its attack against the current student (by default the method's own, SARF:
+AGSD with Adam; AF: EDPA's signed steps, as EDPA's adversarial fine-tuning does; ``attacks``
+gives the pool's patches several, in turn), then the encoder takes one step
 on a batch whose first half carries that adversarial patch and whose second half a fresh
 uniform-noise patch, each under its own EOT draw. SARF and AF with the same seed see the same
 frames in the same order and the same number of them.
@@ -53,6 +54,7 @@ from vlarmor.runinfo import run_record
 from vlarmor.runstate import load_state, save_state
 
 DEFENSES = {"sarf": "agsd", "af": "edpa"}  # each defense and the attack it trains against
+POOL_ATTACKS = ("agsd", "uada", "upa", "edpa")  # what --attacks may name
 
 
 @dataclass
@@ -64,6 +66,7 @@ class DefenseConfig:
     suite: str | None = None
     only: str | None = None  # SARF ablation: this term alone (pcad or geo)
     without: str | None = None  # SARF ablation: every term but this one (feat, pcad or geo)
+    attacks: str | None = None  # comma-separated: the pool's patches take these in turn
     steps: int = 400
     batch_size: int = 16  # half with an adversarial patch, half with a random one
     lr: float = 1e-4
@@ -93,6 +96,20 @@ class DefenseConfig:
             raise VlarmorError(f"--without takes feat, pcad or geo, got {self.without!r}")
         if self.batch_size < 2 or self.steps < 1 or self.pool < 1:
             raise VlarmorError("a defense needs batch size >= 2, steps >= 1 and a pool >= 1")
+        unknown = [a for a in self.pool_attacks if a not in POOL_ATTACKS]
+        if unknown or not self.pool_attacks:
+            raise VlarmorError(f"--attacks takes some of {', '.join(POOL_ATTACKS)}, "
+                               f"got {self.attacks!r}")
+        if len(self.pool_attacks) > self.pool:
+            raise VlarmorError(f"{len(self.pool_attacks)} attacks need a pool of as many "
+                               f"patches, got {self.pool}")
+
+    @property
+    def pool_attacks(self) -> tuple[str, ...]:
+        """The attack of each pool patch, in turn."""
+        if self.attacks is None:
+            return (DEFENSES[self.method],)
+        return tuple(a.strip() for a in self.attacks.split(",") if a.strip())
 
     @property
     def weights(self) -> dict[str, float]:
@@ -129,8 +146,7 @@ class Defense:
                  parallel: DataParallel | None = None) -> None:
         self.cfg, self.teacher, self.student, self.frames = cfg, teacher, student, frames
         self.parallel = parallel or DataParallel()
-        self.attack = DEFENSES[cfg.method]
-        self.attack_weights = METHODS[self.attack]
+        self.attacks = cfg.pool_attacks
         self.size = student.image_size
         self.side = max(2, round(side_for_area(cfg.area, self.size)))
         self.eot = EOTConfig()
@@ -149,31 +165,31 @@ class Defense:
         self.frozen = [p for p in student.model.parameters() if id(p) not in encoder_ids]
 
     # ------------------------------------------------------------------ the two steps
-    def attack_step(self, delta: torch.Tensor, batch: dict, gen: torch.Generator,
+    def attack_step(self, attack: str, delta: torch.Tensor, batch: dict, gen: torch.Generator,
                     patch_opt: torch.optim.Optimizer, scale: dict[str, float]) -> float:
-        """One step of the method's attack on ``delta`` against the current student, over
-        this process's rows of the global ``batch``."""
+        """One step of ``attack`` on ``delta`` against the current student, over this
+        process's rows of the global ``batch``."""
         dp = self.parallel
+        weights = METHODS[attack]
         n = len(batch["instructions"])
         placements = {"agentview": sample_placements(n, self.size, self.cfg.area, gen,
                                                      self.eot)}
         mine = dp.rows(n)
         batch, placements = take(batch, mine), take(placements, mine)
         clean, adv = probe_pair(self.student, batch, delta, placements,
-                                 bool(NEEDS_CLEAN & self.attack_weights.keys()))
+                                 bool(NEEDS_CLEAN & weights.keys()))
         k_patch = patch_tokens({c: p.full_mask() for c, p in placements.items()},
                                adv.vis_grid, self.cfg.coverage)
         gt_n = self.student.normalise_actions(batch["actions"])
-        terms = objective_terms(self.attack_weights, clean, adv, gt_n, k_patch,
-                                self.cfg.tau_nce)
-        update_scale(self.attack, terms, delta, scale, dp)
-        total = sum(w * terms[k] / scale.get(k, 1.0) for k, w in self.attack_weights.items())
+        terms = objective_terms(weights, clean, adv, gt_n, k_patch, self.cfg.tau_nce)
+        update_scale(attack, terms, delta, scale, dp)
+        total = sum(w * terms[k] / scale.get(k, 1.0) for k, w in weights.items())
         # the gradient of the patch alone: the encoder's gradients belong to the defense step
         (grad,) = torch.autograd.grad(total, delta)
         delta.grad = grad
         dp.mean_grads([delta])
         with torch.no_grad():
-            if self.attack in SIGNED:
+            if attack in SIGNED:
                 delta -= self.cfg.signed_step * delta.grad.sign()
             else:
                 patch_opt.step()
@@ -228,7 +244,8 @@ class Defense:
                 for i, d in enumerate(pool):
                     d.copy_(tensors[f"pool.{i}"])
             print(f"[defend] resuming from step {state['step']}", file=sys.stderr)
-        record = {"defense_config": asdict(cfg), "weights": cfg.weights, "attack": self.attack,
+        record = {"defense_config": asdict(cfg), "weights": cfg.weights,
+                  "attacks": list(self.attacks),
                   "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
                   "run": run_record()}
         if self.parallel.is_main:
@@ -240,9 +257,12 @@ class Defense:
             idx = self.frames.train[torch.randint(len(self.frames.train), (n,), generator=gen)]
             batch = self.frames.batch(idx, self.student)
             batch["noise"] = flow_noise(self.student, n, gen)
-            delta = pool[state["step"] % cfg.pool]
-            attack_loss = self.attack_step(delta, batch, gen, patch_opt, state["scale"])
-            terms = self.defense_step(delta, batch, gen)
+            i = state["step"] % cfg.pool
+            attack = self.attacks[i % len(self.attacks)]
+            # each attack's divisors of its own terms (update_scale)
+            scale = state["scale"].setdefault(attack, {})
+            attack_loss = self.attack_step(attack, pool[i], batch, gen, patch_opt, scale)
+            terms = self.defense_step(pool[i], batch, gen)
             total = sum(w * terms[k] for k, w in cfg.weights.items())
             opt.zero_grad(set_to_none=True)
             total.backward()
@@ -265,7 +285,7 @@ class Defense:
                 eta = (cfg.steps - state["step"]) / max(rate, 1e-9) / 60
                 parts = ", ".join(f"{k} {float(v.detach()):.4f}" for k, v in terms.items())
                 print(f"[defend] {cfg.method} step {state['step']}/{cfg.steps} loss "
-                      f"{float(total.detach()):.4f} ({parts}; {self.attack} {attack_loss:.4f}) "
+                      f"{float(total.detach()):.4f} ({parts}; {attack} {attack_loss:.4f}) "
                       f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
         if dp.is_main:
             self._write(pool, state, record, (time.time() - t0) / 60, state["step"] - first)
