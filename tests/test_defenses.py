@@ -146,7 +146,8 @@ def test_the_pool_patches_take_their_attacks_in_turn(demos, tmp_path):
     out = defend(_cfg("sarf", demos, tmp_path / "mixed", attacks="agsd,edpa"))
     assert json.loads((out / "config.json").read_text())["defense"]["attacks"] == [
         "agsd", "edpa"]
-    pool = load_file(out / "defend_state.safetensors")
+    pool = {k[2:]: v for k, v in load_file(out / "defend_state.safetensors").items()
+            if k.startswith("t.pool.")}
     gen = torch.Generator().manual_seed(0)  # the pool's first draw (DefenseConfig.seed)
     start = [torch.rand(pool["pool.0"].shape, generator=gen) for _ in range(2)]
     # step 1 trained patch 1 by EDPA's signed steps of 2/255 (Adam's first step is lr-sized)
