@@ -150,11 +150,12 @@ def test_the_pool_patches_take_their_attacks_in_turn(demos, tmp_path):
             if k.startswith("t.pool.")}
     gen = torch.Generator().manual_seed(0)  # the pool's first draw (DefenseConfig.seed)
     start = [torch.rand(pool["pool.0"].shape, generator=gen) for _ in range(2)]
-    # step 1 trained patch 1 by EDPA's signed steps of 2/255 (Adam's first step is lr-sized)
+    # step 1 moved patch 1 by one EDPA signed step of 2/255; step 0 moved patch 0 by one
+    # Adam step of AGSD, about the learning rate (0.02) where its gradient is not zero
     inside = (start[1] > 0.01) & (start[1] < 0.99)
     step = (pool["pool.1"] - start[1])[inside].abs()
     assert torch.allclose(step, torch.full_like(step, 2 / 255))
-    assert not torch.allclose((pool["pool.0"] - start[0]).abs().max(), torch.tensor(2 / 255))
+    assert (pool["pool.0"] - start[0]).abs().max() > 0.015
 
 
 def test_defend_bad_input_exits_2(tmp_path, capsys):

@@ -288,12 +288,11 @@ class Defense:
                       f"{float(total.detach()):.4f} ({parts}; {attack} {attack_loss:.4f}) "
                       f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
         if dp.is_main:
-            self._write(pool, state, record, (time.time() - t0) / 60, state["step"] - first)
+            self._write(state, record, (time.time() - t0) / 60, state["step"] - first)
         dp.barrier()
         return self.out
 
-    def _write(self, pool: list[torch.Tensor], state: dict, record: dict, minutes: float,
-               steps_this_run: int) -> Path:
+    def _write(self, state: dict, record: dict, minutes: float, steps_this_run: int) -> Path:
         # a resumed run's minutes cover only the steps it took itself
         self.student.save(self.out, {"defense": {
             **record, "steps": state["step"], "minutes_this_run": round(minutes, 2),
