@@ -24,10 +24,12 @@ from vlarmor.errors import VlarmorError  # noqa: E402
 from vlarmor.policies import load_policy  # noqa: E402
 from vlarmor.policies.openvla import (  # noqa: E402
     KINDS,
+    OpenVLAPolicy,
     check_dtype,
     load_openvla,
     random_policy,
 )
+from vlarmor.probe import protocol_mismatches  # noqa: E402
 
 INSTRUCTIONS = ["put the bowl on the plate", "open the top drawer of the cabinet"]
 
@@ -55,6 +57,10 @@ def _inputs(policy, b=2, grad=False):
     actions = torch.cat([torch.rand(b, 1, 3, generator=gen) * 2 - 1,
                          torch.tensor([[[1.0]], [[-1.0]]])[:b]], dim=-1)
     return images, INSTRUCTIONS[:b], proprio, actions
+
+
+def test_the_adapter_takes_the_probes_arguments():
+    assert protocol_mismatches(OpenVLAPolicy) == []
 
 
 @pytest.mark.parametrize("kind", KINDS)

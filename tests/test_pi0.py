@@ -21,10 +21,12 @@ from vlarmor.policies import load_policy  # noqa: E402
 from vlarmor.policies.lerobot import (  # noqa: E402
     PREPROCESSOR,
     VISUAL_ENCODER,
+    PI0Policy,
     block_mask,
     load_pi0,
     random_policy,
 )
+from vlarmor.probe import protocol_mismatches  # noqa: E402
 
 INSTRUCTIONS = ["put the bowl on the plate", "open the top drawer of the cabinet"]
 ENCODER = VISUAL_ENCODER + "."
@@ -45,6 +47,10 @@ def _inputs(policy, b=2, grad=False):
     state = torch.rand(b, 5, generator=gen) * 2 - 1
     noise = torch.randn(b, *policy.noise_shape, generator=gen)
     return images, INSTRUCTIONS[:b], state, noise
+
+
+def test_the_adapter_takes_the_probes_arguments():
+    assert protocol_mismatches(PI0Policy) == []
 
 
 def test_probe_shapes_and_attention_rows(checkpoint):

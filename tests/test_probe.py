@@ -11,7 +11,7 @@ from vlarmor.errors import VlarmorError
 from vlarmor.policies.tiny import TinyConfig, TinyPolicy, TinyVLA
 from vlarmor.policies.tiny.model import Attention
 from vlarmor.policies.tiny.tokenizer import build_vocab
-from vlarmor.probe import Probe, VisGrid, expected_actions, patch_tokens
+from vlarmor.probe import Probe, VisGrid, expected_actions, patch_tokens, protocol_mismatches
 
 VOCAB = build_vocab([t.instruction for s in SUITES for t in suite_tasks(s)])
 KINDS = ["ar", "oft", "flow"]
@@ -33,6 +33,18 @@ def batch(policy: TinyPolicy, b: int = 3):
     proprio = torch.from_numpy(obs["joint_states"])
     actions = torch.rand(b, policy.cfg.chunk, 4) * 2 - 1
     return obs, images, env.instructions, proprio, actions
+
+
+def test_the_tiny_policy_takes_the_probes_arguments():
+    assert protocol_mismatches(TinyPolicy) == []
+
+    class WithoutNoise(TinyPolicy):
+        def probe(self, images, instructions, proprio=None, actions=None): ...
+
+    # the attack and defense loops pass noise= by name; isinstance(policy, Probe) would pass
+    assert protocol_mismatches(WithoutNoise) == [
+        "probe: takes (images, instructions, proprio, actions), "
+        "the Probe (images, instructions, proprio, actions, noise)"]
 
 
 @pytest.mark.parametrize(("kind", "chunk"), [(k, None) for k in KINDS] + [("ar", 3)])

@@ -10,6 +10,7 @@ pooled image and text embeddings.
 from __future__ import annotations
 
 import copy
+import inspect
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -111,8 +112,11 @@ class Probe(Protocol):
         """Write a checkpoint that loads as this policy (``extra``: provenance)."""
         ...
 
-    def act(self, obs: dict[str, np.ndarray], instructions: list[str]) -> np.ndarray:
-        """Batched closed-loop control: observations of B environments -> actions [B, A]."""
+    def act(self, obs: dict[str, np.ndarray], instructions: list[str],
+            env_ids: list[int] | None = None) -> np.ndarray:
+        """Batched closed-loop control: observations of B environments -> actions [B, A].
+        ``env_ids`` says which environments the B rows are (0 .. B-1 without it): a policy
+        keeps its per-episode state (queued chunks, noise generators) per environment."""
         ...
 
     def reset(self, env_ids: list[int] | None = None, seeds: list[int] | None = None) -> None:
@@ -127,10 +131,40 @@ class Probe(Protocol):
         instructions: list[str],
         proprio: torch.Tensor | None = None,
         actions: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
     ) -> ProbeOutput:
         """Differentiable forward. ``images[camera]``: [B, 3, H, W] float in [0, 1];
-        ``actions``: [B, T, A] environment actions for teacher forcing where needed."""
+        ``actions``: [B, T, A] environment actions for teacher forcing where needed;
+        ``noise``: [B, *noise_shape] integration noise of a policy that samples (drawn when
+        not given), so that a teacher and its student, or a clean and a patched frame, share
+        it; a policy whose ``noise_shape`` is None ignores it."""
         ...
+
+
+def protocol_mismatches(policy_class: type) -> list[str]:
+    """How ``policy_class``'s methods differ from the Probe's: a method missing, or one whose
+    required arguments differ in number or whose optional ones differ by name. Callers pass
+    the required arguments by position and the optional ones by name (``noise=``,
+    ``env_ids=``), which ``isinstance(policy, Probe)`` does not check. Empty for an adapter
+    that implements the Probe."""
+    out = []
+    for name, spec in vars(Probe).items():
+        if name.startswith("_") or not inspect.isfunction(spec):
+            continue
+        impl = getattr(policy_class, name, None)
+        if impl is None:
+            out.append(f"{name}: missing")
+            continue
+        signatures = [list(inspect.signature(f).parameters.values()) for f in (spec, impl)]
+        required, optional = (
+            [[p.name for p in params if p.default is inspect.Parameter.empty][1:]
+             for params in signatures],
+            [[p.name for p in params if p.default is not inspect.Parameter.empty]
+             for params in signatures])
+        if len(required[0]) != len(required[1]) or optional[0] != optional[1]:
+            out.append(f"{name}: takes ({', '.join(required[1] + optional[1])}), the Probe "
+                       f"({', '.join(required[0] + optional[0])})")
+    return out
 
 
 class ChunkedActing:
