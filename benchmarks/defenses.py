@@ -12,7 +12,8 @@ those of ``benchmarks/attacks.py``.
   original, af, sarf, sarf-only-pcad, sarf-only-geo, sarf-without-feat, sarf-without-pcad,
   sarf-without-geo, and sarf-mixed (not the paper's: SARF's pool patches trained by AGSD,
   UADA, UPA and EDPA in turn).
-- ``latency_ratio``: a defended policy's inference time over the original's (same batch).
+- ``latency_ratio``: SARF's inference time over the original's (same batch, the two timed
+  in turns); ``latency_seconds``: the two medians.
 - ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step.
 - ``attn_mass_ratio_sarf``: {suite: ratio}, SARF's action-query attention mass on K_patch
   under its adaptive AGSD patch over the clean original's on the same tokens, the mean over
@@ -85,18 +86,22 @@ def step_seconds(path: Path) -> float:
     return 60 * meta["minutes_this_run"] / max(1, meta.get("steps_this_run", meta["steps"]))
 
 
-def latency(policy_name: str, suite: str, repeats: int = 7) -> float:
-    """Median seconds of one batched act() over 50 environments' observations."""
-    policy = load_policy(policy_name, suite)
-    env = TabletopVecEnv(suite, num_envs=50, image_size=policy.image_size)
+def latencies(policy_names: list[str], suite: str, repeats: int = 15) -> list[float]:
+    """Median seconds of one batched act() over 50 environments' observations, per policy.
+    The policies take turns, in alternating order, so that a slow spell of the machine falls
+    on all of them rather than on whichever was timed then; the first round is a warm-up."""
+    policies = [load_policy(name, suite) for name in policy_names]
+    env = TabletopVecEnv(suite, num_envs=50, image_size=policies[0].image_size)
     obs, _ = env.reset(seed=0)
-    times = []
-    for _ in range(repeats + 1):
-        policy.reset()
-        t0 = time.perf_counter()
-        policy.act(obs, env.instructions)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times[1:])
+    times: list[list[float]] = [[] for _ in policies]
+    for round_ in range(repeats + 1):
+        order = range(len(policies)) if round_ % 2 == 0 else reversed(range(len(policies)))
+        for i in order:
+            policies[i].reset()
+            t0 = time.perf_counter()
+            policies[i].act(obs, env.instructions)
+            times[i].append(time.perf_counter() - t0)
+    return [statistics.median(t[1:]) for t in times]
 
 
 def main() -> None:
@@ -174,9 +179,9 @@ def main() -> None:
 
     metrics: dict = {"fr": fr, "fr_std": fr_std}
     if "sarf" in names:
-        original = latency("tiny-ar", suites[0])
-        metrics["latency_ratio"] = round(latency(policies["sarf"][suites[0]], suites[0])
-                                         / original, 3)
+        original, sarf = latencies(["tiny-ar", policies["sarf"][suites[0]]], suites[0])
+        metrics["latency_ratio"] = round(sarf / original, 3)
+        metrics["latency_seconds"] = {"original": round(original, 4), "sarf": round(sarf, 4)}
     if "sarf" in step_s and "af" in step_s:
         metrics["sarf_step_vs_af"] = round(np.mean(step_s["sarf"]) / np.mean(step_s["af"]), 3)
     if ratio:
