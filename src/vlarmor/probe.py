@@ -141,6 +141,13 @@ class Probe(Protocol):
         ...
 
 
+def _arguments(method) -> tuple[list[str], list[str]]:
+    """A method's required arguments (``self`` left out) and its optional ones, by name."""
+    params = list(inspect.signature(method).parameters.values())[1:]
+    required = [p.name for p in params if p.default is inspect.Parameter.empty]
+    return required, [p.name for p in params if p.default is not inspect.Parameter.empty]
+
+
 def protocol_mismatches(policy_class: type) -> list[str]:
     """How ``policy_class``'s methods differ from the Probe's: a method missing, or one whose
     required arguments differ in number or whose optional ones differ by name. Callers pass
@@ -155,15 +162,10 @@ def protocol_mismatches(policy_class: type) -> list[str]:
         if impl is None:
             out.append(f"{name}: missing")
             continue
-        signatures = [list(inspect.signature(f).parameters.values()) for f in (spec, impl)]
-        required, optional = (
-            [[p.name for p in params if p.default is inspect.Parameter.empty][1:]
-             for params in signatures],
-            [[p.name for p in params if p.default is not inspect.Parameter.empty]
-             for params in signatures])
-        if len(required[0]) != len(required[1]) or optional[0] != optional[1]:
-            out.append(f"{name}: takes ({', '.join(required[1] + optional[1])}), the Probe "
-                       f"({', '.join(required[0] + optional[0])})")
+        (want, want_opt), (have, have_opt) = _arguments(spec), _arguments(impl)
+        if len(want) != len(have) or want_opt != have_opt:
+            out.append(f"{name}: takes ({', '.join(have + have_opt)}), the Probe "
+                       f"({', '.join(want + want_opt)})")
     return out
 
 
