@@ -14,7 +14,8 @@ those of ``benchmarks/attacks.py``.
   UADA, UPA and EDPA in turn).
 - ``latency_ratio``: SARF's inference time over the original's (same batch, the two timed
   in turns); ``latency_seconds``: the two medians.
-- ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step.
+- ``sarf_step_vs_af``: seconds per SARF training step over seconds per AF step, the two timed
+  in turns on the same batches (``step_seconds``), the mean over the suites of the ratio.
 - ``attn_mass_ratio_sarf``: {suite: ratio}, SARF's action-query attention mass on K_patch
   under its adaptive AGSD patch over the clean original's on the same tokens, the mean over
   the steps of one rollout per task (the bar: within 2x). The placement, hence K_patch, is
@@ -33,7 +34,6 @@ full protocol writes beside ``defenses.json`` and leaves it whole.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -44,7 +44,8 @@ from _record import record
 from attacks import AREA, METHODS, attention_ratio, craft, fr_of
 from attacks import ROOT as ATTACKS
 
-from vlarmor.defenses.finetune import DefenseConfig, defend
+from vlarmor.attacks.optimise import Frames
+from vlarmor.defenses.finetune import Defense, DefenseConfig, defend
 from vlarmor.demos import collect
 from vlarmor.envs.tabletop import SUITES, TabletopVecEnv
 from vlarmor.policies import load_policy
@@ -80,10 +81,28 @@ def defended(name: str, suite: str) -> Path:
     return out
 
 
-def step_seconds(path: Path) -> float:
-    meta = json.loads((path / "config.json").read_text())["defense"]
-    # records older than steps_this_run come from runs that were never resumed
-    return 60 * meta["minutes_this_run"] / max(1, meta.get("steps_this_run", meta["steps"]))
+def step_seconds(suite: str, repeats: int = 15) -> dict[str, float]:
+    """Median seconds of one training step (its attack's step and its encoder's) of AF and of
+    SARF, both from the original tiny-ar, on the same batches: in each round the two start from
+    the same random state, so they draw the same frames, EOT placements and patches, and take
+    turns in alternating order; the first round is a warm-up. Nothing is written."""
+    data = [str(ATTACKS / "patches" / suite / "demos.hdf5")]
+    defenses = {}
+    for method in ("af", "sarf"):
+        student = load_policy("tiny-ar", suite)
+        cfg = DefenseConfig(method, "tiny-ar", data, "", suite=suite)
+        defenses[method] = Defense(cfg, student.frozen_twin(), student,
+                                   Frames(data, student, cfg.val_fraction))
+    times: dict[str, list[float]] = {m: [] for m in defenses}
+    for round_ in range(repeats + 1):
+        start = torch.Generator().manual_seed(round_).get_state()
+        order = list(defenses) if round_ % 2 == 0 else list(reversed(defenses))
+        for method in order:
+            defenses[method].gen.set_state(start)
+            t0 = time.perf_counter()
+            defenses[method].train_step()
+            times[method].append(time.perf_counter() - t0)
+    return {m: statistics.median(t[1:]) for m, t in times.items()}
 
 
 def latencies(policy_names: list[str], suite: str, repeats: int = 15) -> list[float]:
@@ -139,9 +158,6 @@ def main() -> None:
         for name in names:
             policies[name][suite] = (
                 "tiny-ar" if name == "original" else f"tiny-ar:{defended(name, suite)}")
-            if name != "original":
-                step_s.setdefault(name, []).append(
-                    step_seconds(ROOT / "checkpoints" / suite / name))
         for name in names:
             policy = policies[name][suite]
             for condition in conditions_of(name):
@@ -160,6 +176,8 @@ def main() -> None:
                 per_task[name][condition][suite] = r["tasks"]
                 print(f"{name} {condition} {suite}: FR {100 * r['fr_mean']:.1f} "
                       f"+- {100 * r['fr_std']:.1f}", flush=True)
+        if "sarf" in names and "af" in names:
+            step_s[suite] = step_seconds(suite)
         if "sarf" in names and "agsd" in conditions:
             patch = craft("agsd", suite, policy=policies["sarf"][suite],
                           folder=ROOT / "patches" / "sarf")
@@ -182,8 +200,9 @@ def main() -> None:
         original, sarf = latencies(["tiny-ar", policies["sarf"][suites[0]]], suites[0])
         metrics["latency_ratio"] = round(sarf / original, 3)
         metrics["latency_seconds"] = {"original": round(original, 4), "sarf": round(sarf, 4)}
-    if "sarf" in step_s and "af" in step_s:
-        metrics["sarf_step_vs_af"] = round(np.mean(step_s["sarf"]) / np.mean(step_s["af"]), 3)
+    if step_s:
+        metrics["sarf_step_vs_af"] = round(float(np.mean(
+            [t["sarf"] / t["af"] for t in step_s.values()])), 3)
     if ratio:
         metrics["attn_mass_ratio_sarf"] = ratio
     record(args.record, metrics, {
@@ -193,7 +212,8 @@ def main() -> None:
         "attn_mass_ratio_sarf_over_own_clean": ratio_own,
         "attn_mass_ratio_original": ratio_original,
         "attn_on_patch_tokens_per_step_original": mass_original,
-        "defense_step_seconds": {k: float(np.mean(v)) for k, v in step_s.items()},
+        "defense_step_seconds": {suite: {m: round(t, 4) for m, t in v.items()}
+                                 for suite, v in step_s.items()},
         "episodes_per_task": args.episodes_per_task, "seeds": seeds, "suites": suites,
         "defenses": names, "conditions": conditions,
         "ablation_conditions": ablation_conditions,

@@ -163,6 +163,13 @@ class Defense:
         student.model.eval()  # no dropout or batch statistics in the encoder to switch
         encoder_ids = {id(p) for p in self.encoder.parameters()}
         self.frozen = [p for p in student.model.parameters() if id(p) not in encoder_ids]
+        # the game's state: what a checkpoint holds and a resumed run loads back
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.pool = [torch.rand(3, self.side, self.side, generator=self.gen).requires_grad_(True)
+                     for _ in range(cfg.pool)]
+        self.patch_opt = torch.optim.Adam(self.pool, lr=cfg.attack_lr)
+        self.opt = torch.optim.AdamW(self.encoder.parameters(), lr=cfg.lr, weight_decay=0.0)
+        self.state: dict = {"step": 0, "curve": [], "scale": {}}
 
     # ------------------------------------------------------------------ the two steps
     def attack_step(self, attack: str, delta: torch.Tensor, batch: dict, gen: torch.Generator,
@@ -226,66 +233,67 @@ class Defense:
                              self.cfg.tau_attn)
 
     # ------------------------------------------------------------------ loop
+    def train_step(self) -> tuple[str, float, float, dict[str, float]]:
+        """One round of the game on a fresh batch: the pool's next patch takes its attack's
+        step, then the encoder its defense step. Returns the attack, its loss, the defense's
+        loss and its terms (each the mean over processes)."""
+        cfg, dp, gen, state = self.cfg, self.parallel, self.gen, self.state
+        n = cfg.batch_size * dp.world  # the global batch; each process probes its rows
+        idx = self.frames.train[torch.randint(len(self.frames.train), (n,), generator=gen)]
+        batch = self.frames.batch(idx, self.student)
+        batch["noise"] = flow_noise(self.student, n, gen)
+        i = state["step"] % cfg.pool
+        attack = self.attacks[i % len(self.attacks)]
+        # each attack's divisors of its own terms (update_scale)
+        scale = state["scale"].setdefault(attack, {})
+        attack_loss = self.attack_step(attack, self.pool[i], batch, gen, self.patch_opt, scale)
+        terms = self.defense_step(self.pool[i], batch, gen)
+        total = sum(w * terms[k] for k, w in cfg.weights.items())
+        self.opt.zero_grad(set_to_none=True)
+        total.backward()
+        if any(p.grad is not None for p in self.frozen):
+            raise RuntimeError("a parameter outside the visual encoder received a gradient")
+        dp.mean_grads(self.encoder.parameters())
+        self.opt.step()
+        state["step"] += 1
+        values = dp.mean({k: float(v.detach()) for k, v in terms.items()})
+        loss = dp.mean({"t": float(total.detach())})["t"]
+        state["curve"].append([state["step"], loss, attack_loss, values])
+        return attack, attack_loss, loss, values
+
     def run(self) -> Path:
-        cfg = self.cfg
-        gen = torch.Generator().manual_seed(cfg.seed)
-        pool = [torch.rand(3, self.side, self.side, generator=gen).requires_grad_(True)
-                for _ in range(cfg.pool)]
-        patch_opt = torch.optim.Adam(pool, lr=cfg.attack_lr)
-        opt = torch.optim.AdamW(self.encoder.parameters(), lr=cfg.lr, weight_decay=0.0)
-        state: dict = {"step": 0, "curve": [], "scale": {}}
+        cfg, dp = self.cfg, self.parallel
+        optimisers = {"encoder": self.opt, "patches": self.patch_opt}
         self.out.mkdir(parents=True, exist_ok=True)
         if self.state_path.is_file():
-            tensors, state = load_state(self.state_path, {"encoder": opt, "patches": patch_opt},
-                                        gen)
+            tensors, self.state = load_state(self.state_path, optimisers, self.gen)
             self.encoder.load_state_dict({k[8:]: v for k, v in tensors.items()
                                           if k.startswith("encoder.")})
             with torch.no_grad():
-                for i, d in enumerate(pool):
+                for i, d in enumerate(self.pool):
                     d.copy_(tensors[f"pool.{i}"])
-            print(f"[defend] resuming from step {state['step']}", file=sys.stderr)
+            print(f"[defend] resuming from step {self.state['step']}", file=sys.stderr)
+        state = self.state
         record = {"defense_config": asdict(cfg), "weights": cfg.weights,
                   "attacks": list(self.attacks),
                   "frames": {"train": len(self.frames.train), "val": len(self.frames.val)},
                   "run": run_record()}
-        if self.parallel.is_main:
+        if dp.is_main:
             (self.out / "defend_config.json").write_text(json.dumps(record, indent=2) + "\n")
         t0, first = time.time(), state["step"]
-        dp = self.parallel
         while state["step"] < cfg.steps:
-            n = cfg.batch_size * dp.world  # the global batch; each process probes its rows
-            idx = self.frames.train[torch.randint(len(self.frames.train), (n,), generator=gen)]
-            batch = self.frames.batch(idx, self.student)
-            batch["noise"] = flow_noise(self.student, n, gen)
-            i = state["step"] % cfg.pool
-            attack = self.attacks[i % len(self.attacks)]
-            # each attack's divisors of its own terms (update_scale)
-            scale = state["scale"].setdefault(attack, {})
-            attack_loss = self.attack_step(attack, pool[i], batch, gen, patch_opt, scale)
-            terms = self.defense_step(pool[i], batch, gen)
-            total = sum(w * terms[k] for k, w in cfg.weights.items())
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if any(p.grad is not None for p in self.frozen):
-                raise RuntimeError("a parameter outside the visual encoder received a gradient")
-            dp.mean_grads(self.encoder.parameters())
-            opt.step()
-            state["step"] += 1
-            values = dp.mean({k: float(v.detach()) for k, v in terms.items()})
-            state["curve"].append([state["step"], dp.mean({"t": float(total.detach())})["t"],
-                                   attack_loss, values])
+            attack, attack_loss, loss, values = self.train_step()
             if dp.is_main and (state["step"] % cfg.checkpoint_every == 0
                                or state["step"] == cfg.steps):
                 tensors = {f"encoder.{k}": v for k, v in self.encoder.state_dict().items()}
-                tensors.update({f"pool.{i}": d for i, d in enumerate(pool)})
-                save_state(self.state_path, tensors, {"encoder": opt, "patches": patch_opt},
-                           gen, state)
+                tensors.update({f"pool.{i}": d for i, d in enumerate(self.pool)})
+                save_state(self.state_path, tensors, optimisers, self.gen, state)
             if dp.is_main and (state["step"] % 10 == 0 or state["step"] == cfg.steps):
                 rate = (state["step"] - first) / (time.time() - t0)
                 eta = (cfg.steps - state["step"]) / max(rate, 1e-9) / 60
-                parts = ", ".join(f"{k} {float(v.detach()):.4f}" for k, v in terms.items())
+                parts = ", ".join(f"{k} {v:.4f}" for k, v in values.items())
                 print(f"[defend] {cfg.method} step {state['step']}/{cfg.steps} loss "
-                      f"{float(total.detach()):.4f} ({parts}; {attack} {attack_loss:.4f}) "
+                      f"{loss:.4f} ({parts}; {attack} {attack_loss:.4f}) "
                       f"{rate:.2f} steps/s ETA {eta:.1f} min", file=sys.stderr, flush=True)
         if dp.is_main:
             self._write(state, record, (time.time() - t0) / 60, state["step"] - first)
