@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -81,46 +82,50 @@ def defended(name: str, suite: str) -> Path:
     return out
 
 
-def step_seconds(suite: str, repeats: int = 15) -> dict[str, float]:
+def in_turns(calls: dict[str, tuple[Callable[[int], object], Callable[[], object]]],
+             repeats: int = 15) -> dict[str, float]:
+    """Median seconds of each named call, given as (untimed preparation for round r, timed
+    call). The calls take turns, in alternating order, so that a slow spell of the machine
+    falls on all of them rather than on whichever was timed then; round 0 is a warm-up."""
+    names = list(calls)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for round_ in range(repeats + 1):
+        for name in names if round_ % 2 == 0 else reversed(names):
+            prepare, call = calls[name]
+            prepare(round_)
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    return {n: statistics.median(t[1:]) for n, t in times.items()}
+
+
+def step_seconds(suite: str) -> dict[str, float]:
     """Median seconds of one training step (its attack's step and its encoder's) of AF and of
-    SARF, both from the original tiny-ar, on the same batches: in each round the two start from
-    the same random state, so they draw the same frames, EOT placements and patches, and take
-    turns in alternating order; the first round is a warm-up. Nothing is written."""
+    SARF, both from the original tiny-ar, timed in turns on the same batches: in each round
+    the two start from the same random state, so they draw the same frames, EOT placements and
+    patches. Nothing is written."""
     data = [str(ATTACKS / "patches" / suite / "demos.hdf5")]
-    defenses = {}
+    calls = {}
     for method in ("af", "sarf"):
         student = load_policy("tiny-ar", suite)
         cfg = DefenseConfig(method, "tiny-ar", data, "", suite=suite)
-        defenses[method] = Defense(cfg, student.frozen_twin(), student,
-                                   Frames(data, student, cfg.val_fraction))
-    times: dict[str, list[float]] = {m: [] for m in defenses}
-    for round_ in range(repeats + 1):
-        start = torch.Generator().manual_seed(round_).get_state()
-        order = list(defenses) if round_ % 2 == 0 else list(reversed(defenses))
-        for method in order:
-            defenses[method].gen.set_state(start)
-            t0 = time.perf_counter()
-            defenses[method].train_step()
-            times[method].append(time.perf_counter() - t0)
-    return {m: statistics.median(t[1:]) for m, t in times.items()}
+        defense = Defense(cfg, student.frozen_twin(), student,
+                          Frames(data, student, cfg.val_fraction))
+        calls[method] = (lambda round_, gen=defense.gen: gen.manual_seed(round_),
+                         defense.train_step)
+    return in_turns(calls)
 
 
-def latencies(policy_names: list[str], suite: str, repeats: int = 15) -> list[float]:
-    """Median seconds of one batched act() over 50 environments' observations, per policy.
-    The policies take turns, in alternating order, so that a slow spell of the machine falls
-    on all of them rather than on whichever was timed then; the first round is a warm-up."""
-    policies = [load_policy(name, suite) for name in policy_names]
-    env = TabletopVecEnv(suite, num_envs=50, image_size=policies[0].image_size)
+def latencies(policy_names: list[str], suite: str) -> list[float]:
+    """Median seconds of one batched act() over 50 environments' observations, per policy,
+    the policies timed in turns."""
+    policies = {name: load_policy(name, suite) for name in policy_names}
+    env = TabletopVecEnv(suite, num_envs=50, image_size=policies[policy_names[0]].image_size)
     obs, _ = env.reset(seed=0)
-    times: list[list[float]] = [[] for _ in policies]
-    for round_ in range(repeats + 1):
-        order = range(len(policies)) if round_ % 2 == 0 else reversed(range(len(policies)))
-        for i in order:
-            policies[i].reset()
-            t0 = time.perf_counter()
-            policies[i].act(obs, env.instructions)
-            times[i].append(time.perf_counter() - t0)
-    return [statistics.median(t[1:]) for t in times]
+    seconds = in_turns({
+        name: (lambda _, p=p: p.reset(), lambda p=p: p.act(obs, env.instructions))
+        for name, p in policies.items()})
+    return [seconds[name] for name in policy_names]
 
 
 def main() -> None:
