@@ -4,12 +4,13 @@ and, after SARF, FR under an AGSD patch re-optimised against the defended policy
 and clean. Not named libero.py: that name would hide the libero package.
 
 Stages, each resumable from its output under ``--workdir`` (a killed run started again
-with the same command loses nothing): the expert's demonstrations (one file per task),
-``vlarmor train``, the clean evaluation, the AGSD attack, its evaluation, ``vlarmor defend
---method sarf``, the adaptive attack, and the defended policy's two evaluations. Every
-evaluation runs the protocol's step limit, ``--episodes-per-task`` trials per task from the
-official initial states, seed 0. Writes ``benchmarks/results/libero_policy.json`` after
-each evaluation (``complete`` false until the last).
+with the same command loses nothing): the expert's demonstrations (one file per task, the
+tasks side by side in up to ``--workers`` processes), ``vlarmor train``, the clean
+evaluation, the AGSD attack, its evaluation, ``vlarmor defend --method sarf``, the adaptive
+attack, and the defended policy's two evaluations. Every evaluation runs the protocol's step
+limit, ``--episodes-per-task`` trials per task from the official initial states, seed 0.
+Writes ``benchmarks/results/libero_policy.json`` after each evaluation (``complete`` false
+until the last).
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
 """
@@ -17,6 +18,8 @@ each evaluation (``complete`` false until the last).
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import os
 import sys
 import time
 from pathlib import Path
@@ -45,15 +48,23 @@ def timed(name: str, fn, *args):
 
 
 def demonstrations(args, work: Path) -> list[str]:
-    paths = []
-    for t in args.task_ids:
-        path = work / f"demos_task{t}.hdf5"
-        if not path.is_file():
-            summary = collect_libero(args.suite, args.demos_per_task, path, [t], args.noise,
-                                     seed=0)
-            print(f"[libero_policy] task {t}: {summary}", file=sys.stderr, flush=True)
-        paths.append(str(path))
-    return paths
+    paths = {t: work / f"demos_task{t}.hdf5" for t in args.task_ids}
+    missing = [t for t, path in paths.items() if not path.is_file()]
+    # One process per task, up to --workers: each task's file depends only on its own
+    # arguments (its noise generator starts from seed 0), so running them side by side
+    # writes the same files as one after another.
+    jobs = [(args.suite, args.demos_per_task, paths[t], [t], args.noise, 0) for t in missing]
+    if jobs:
+        with multiprocessing.get_context("spawn").Pool(
+                min(max(args.workers, 1), len(jobs)), initializer=one_render_thread) as pool:
+            for summary in pool.starmap(collect_libero, jobs):
+                print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
+    return [str(paths[t]) for t in args.task_ids]
+
+
+def one_render_thread() -> None:
+    """Mesa's software rasteriser in one thread per process, as the Ray workers have it."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
 def train_policy(args, work: Path, demos: list[str]) -> str:
