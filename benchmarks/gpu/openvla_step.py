@@ -121,7 +121,14 @@ def main() -> None:
         "device": torch.cuda.get_device_name(0) if cuda else "cpu",
     }, {"size": args.size, "dtype": dtype, "parameters": params, "build_s": round(build_s, 1),
         "agsd_peak_mem_gb": agsd_mem, "sarf_peak_mem_gb": sarf_mem, "repeats": args.repeats,
-        "note": "random weights; frames are random images at the model's resolution"})
+        "note": "random weights; frames are random images at the model's resolution",
+        "agsd_step": "Attack.terms and Attack.total on one EOT batch, backward, Adam on the "
+                     "patch",
+        "sarf_step": "Defense.defense_step (teacher on the clean frames, student on the "
+                     "patched ones), backward, AdamW on the visual encoder; without the "
+                     "defense's patch step, which is an attack step like agsd_step's. "
+                     "benchmarks/defenses.py's sarf_step_vs_af times Defense.train_step, "
+                     "both steps"})
 
 
 if __name__ == "__main__":
