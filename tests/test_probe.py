@@ -199,6 +199,28 @@ def test_ar_decoding_matches_teacher_forcing(chunk):
     assert not torch.allclose(expected, greedy)
 
 
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_ar_action_tokens_read_only_the_tokens_before_them(chunk):
+    """OpenVLA's causal mask: changing the j-th action token fed in changes the logits of the
+    tokens after it and of none before it (nor its own)."""
+    policy = make_policy("ar", chunk)
+    _, images, text, proprio, actions = batch(policy)
+    ids, mask = policy.tokenizer.encode(text)
+    p_n = policy.normalise_proprio(proprio)
+    a_n = policy.normalise_actions(actions)
+    n_tokens = chunk * 4
+    with torch.no_grad():
+        base = policy.model(images, ids, mask, p_n, a_n).action_logits.flatten(1, 2)
+        for j in (0, n_tokens // 2, n_tokens - 1):
+            moved = a_n.clone().flatten(1)
+            moved[:, j] = -moved[:, j].sign() * 0.9  # to another bin, far from its own
+            out = policy.model(images, ids, mask, p_n, moved.view_as(a_n)).action_logits
+            out = out.flatten(1, 2)
+            torch.testing.assert_close(out[:, : j + 1], base[:, : j + 1], atol=1e-5, rtol=0)
+            if j + 1 < n_tokens:
+                assert (out[:, j + 1:] - base[:, j + 1:]).abs().amax() > 1e-3
+
+
 def test_an_unknown_action_readout_is_refused():
     with pytest.raises(ValueError, match="unknown action_readout 'mode'"):
         TinyConfig("ar", VOCAB, action_readout="mode")
