@@ -55,16 +55,21 @@ def demonstrations(args, work: Path) -> list[str]:
     # writes the same files as one after another.
     jobs = [(args.suite, args.demos_per_task, paths[t], [t], args.noise, 0) for t in missing]
     if jobs:
+        processes = min(max(args.workers, 1), len(jobs))
         with multiprocessing.get_context("spawn").Pool(
-                min(max(args.workers, 1), len(jobs)), initializer=one_render_thread) as pool:
+                processes, initializer=render_threads,
+                initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
             for summary in pool.starmap(collect_libero, jobs):
                 print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
     return [str(paths[t]) for t in args.task_ids]
 
 
-def one_render_thread() -> None:
-    """Mesa's software rasteriser in one thread per process, as the Ray workers have it."""
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+def render_threads(threads: int) -> None:
+    """Share the cores among the processes' Mesa rasterisers (each takes them all by default).
+
+    One process alone keeps them all: one thread renders 1.7x slower (`libero_threads.json`).
+    """
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
 
 
 def train_policy(args, work: Path, demos: list[str]) -> str:
