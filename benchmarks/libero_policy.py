@@ -10,9 +10,11 @@ evaluation, the AGSD attack, its evaluation, ``vlarmor defend --method sarf``, t
 attack, and the defended policy's two evaluations. Every evaluation runs the protocol's step
 limit, ``--episodes-per-task`` trials per task from the official initial states, seed 0.
 Writes ``benchmarks/results/libero_policy.json`` after each evaluation (``complete`` false
-until the last).
+until the last); ``--record`` names another file, so that a trial run with other arguments
+leaves the recorded one as it is.
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
+                                       [--record NAME]
 """
 
 from __future__ import annotations
@@ -127,6 +129,7 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=4)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--workdir", default="runs/benchmarks/libero_policy")
+    parser.add_argument("--record", default="libero_policy", help="the result file's name")
     args = parser.parse_args()
     args.task_ids = [int(t) for t in args.tasks.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
@@ -151,7 +154,7 @@ def main() -> None:
                 t: round(1 - fr, 4) for t, fr in results["clean"]["tasks"].items()}
         for key in results:
             metrics[f"fr_{key}"] = results[key]["fr_mean"]
-        record("libero_policy", metrics, details)
+        record(args.record, metrics, details)
 
     demos = timed("demonstrations", demonstrations, args, work)
     original = timed("train", train_policy, args, work, demos)
