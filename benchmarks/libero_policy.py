@@ -11,10 +11,11 @@ attack, and the defended policy's two evaluations. Every evaluation runs the pro
 limit, ``--episodes-per-task`` trials per task from the official initial states, seed 0.
 Writes ``benchmarks/results/libero_policy.json`` after each evaluation (``complete`` false
 until the last); ``--record`` names another file, so that a trial run with other arguments
-leaves the recorded one as it is.
+leaves the recorded one as it is. ``--evaluations`` runs some of the four evaluations
+(clean, agsd, sarf_agsd_adaptive, sarf_clean) and only the stages they need.
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
-                                       [--record NAME]
+                                       [--record NAME] [--evaluations sarf_clean]
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ from vlarmor.policies import load_policy  # noqa: E402
 from vlarmor.train import TrainConfig, train  # noqa: E402
 
 MINUTES: dict[str, float] = {}  # this run's share of each stage (less, when it resumed)
+
+
+EVALUATIONS = ("clean", "agsd", "sarf_agsd_adaptive", "sarf_clean")
 
 
 def timed(name: str, fn, *args):
@@ -130,7 +134,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--workdir", default="runs/benchmarks/libero_policy")
     parser.add_argument("--record", default="libero_policy", help="the result file's name")
+    parser.add_argument("--evaluations", default=",".join(EVALUATIONS),
+                        help="which evaluations to run, and the stages they need")
     args = parser.parse_args()
+    wanted = set(args.evaluations.split(","))
+    if not wanted <= set(EVALUATIONS):
+        parser.error(f"--evaluations: {', '.join(sorted(wanted - set(EVALUATIONS)))} "
+                     f"unknown; choose from {', '.join(EVALUATIONS)}")
     args.task_ids = [int(t) for t in args.tasks.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
     work.mkdir(parents=True, exist_ok=True)
@@ -140,6 +150,7 @@ def main() -> None:
         "expert_noise": args.noise, "train_steps": args.train_steps,
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
+        "evaluations": [e for e in EVALUATIONS if e in wanted],
         "minutes_this_run": MINUTES, "workdir": str(work), "results": {},
     }
     results = details["results"]
@@ -147,7 +158,7 @@ def main() -> None:
     def write() -> None:
         """Record what is measured so far, after each evaluation: a run cut short still
         leaves its finished stages in the result file, marked incomplete."""
-        metrics: dict = {"complete": len(results) == 4,
+        metrics: dict = {"complete": set(results) == wanted,
                          "episodes": {k: r["episodes"] for k, r in results.items()}}
         if "clean" in results:
             metrics["clean_success_per_task"] = {
@@ -158,18 +169,23 @@ def main() -> None:
 
     demos = timed("demonstrations", demonstrations, args, work)
     original = timed("train", train_policy, args, work, demos)
-    results["clean"] = evaluation(args, work, "clean", original, None)
-    write()
-    patch = timed("attack_original", agsd, args, work, "original", original, demos)
-    results["agsd"] = evaluation(args, work, "agsd", original, patch)
-    write()
-    defended = timed("defend", sarf, args, work, original, demos)
-    adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
-    results["sarf_agsd_adaptive"] = evaluation(args, work, "sarf_agsd_adaptive", defended,
-                                               adaptive_patch)
-    write()
-    results["sarf_clean"] = evaluation(args, work, "sarf_clean", defended, None)
-    write()
+    if "clean" in wanted:
+        results["clean"] = evaluation(args, work, "clean", original, None)
+        write()
+    if "agsd" in wanted:
+        patch = timed("attack_original", agsd, args, work, "original", original, demos)
+        results["agsd"] = evaluation(args, work, "agsd", original, patch)
+        write()
+    if wanted & {"sarf_agsd_adaptive", "sarf_clean"}:
+        defended = timed("defend", sarf, args, work, original, demos)
+    if "sarf_agsd_adaptive" in wanted:
+        adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
+        results["sarf_agsd_adaptive"] = evaluation(args, work, "sarf_agsd_adaptive", defended,
+                                                   adaptive_patch)
+        write()
+    if "sarf_clean" in wanted:
+        results["sarf_clean"] = evaluation(args, work, "sarf_clean", defended, None)
+        write()
 
 if __name__ == "__main__":
     main()
