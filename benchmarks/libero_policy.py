@@ -81,7 +81,8 @@ def render_threads(threads: int) -> None:
 def train_policy(args, work: Path, demos: list[str]) -> str:
     out = work / "tiny-ar"
     if not (out / "model.safetensors").is_file():
-        train(TrainConfig("tiny-ar", demos, str(out), steps=args.train_steps, lr=1e-3))
+        train(TrainConfig("tiny-ar", demos, str(out), steps=args.train_steps, lr=1e-3,
+                          shift=args.train_shift))
     return f"tiny-ar:{out}"
 
 
@@ -128,6 +129,8 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=0.05,
                         help="std of the expert's executed-translation noise")
     parser.add_argument("--train-steps", type=int, default=2900)
+    parser.add_argument("--train-shift", type=int, default=TrainConfig.shift,
+                        help="the training's random-shift augmentation, in pixels")
     parser.add_argument("--attack-steps", type=int, default=300)
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--num-envs", type=int, default=4)
@@ -148,6 +151,7 @@ def main() -> None:
     details = {
         "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
         "expert_noise": args.noise, "train_steps": args.train_steps,
+        "train_shift": args.train_shift,
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
         "evaluations": [e for e in EVALUATIONS if e in wanted],

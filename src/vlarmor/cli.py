@@ -102,7 +102,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = TrainConfig(policy=args.policy, data=data, out=args.out, steps=args.steps,
                       batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       init=args.init, early_frames=args.early_frames,
-                      early_share=args.early_share, chunk=args.chunk)
+                      early_share=args.early_share, chunk=args.chunk, shift=args.shift)
     out = train(cfg)
     print(f"wrote {out}")
 
@@ -615,6 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="actions per prediction, executed open-loop (default: the --init "
                         "checkpoint's, else the kind's: tiny-ar 1, tiny-oft and tiny-flow 4); "
                         "a tiny-ar --init given another keeps its action tokens and head")
+    p.add_argument("--shift", type=int, default=4,
+                   help="random-shift augmentation: each camera's frame moved by up to this "
+                        "many pixels (default 4; 0: none)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="closed-loop failure rate (resumes in its run dir)")
