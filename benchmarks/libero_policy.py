@@ -82,7 +82,7 @@ def train_policy(args, work: Path, demos: list[str]) -> str:
     out = work / "tiny-ar"
     if not (out / "model.safetensors").is_file():
         train(TrainConfig("tiny-ar", demos, str(out), steps=args.train_steps, lr=1e-3,
-                          shift=args.train_shift))
+                          shift=args.train_shift, seed=args.train_seed))
     return f"tiny-ar:{out}"
 
 
@@ -131,6 +131,7 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=2900)
     parser.add_argument("--train-shift", type=int, default=TrainConfig.shift,
                         help="the training's random-shift augmentation, in pixels")
+    parser.add_argument("--train-seed", type=int, default=0)
     parser.add_argument("--attack-steps", type=int, default=300)
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--num-envs", type=int, default=4)
@@ -151,7 +152,7 @@ def main() -> None:
     details = {
         "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
         "expert_noise": args.noise, "train_steps": args.train_steps,
-        "train_shift": args.train_shift,
+        "train_shift": args.train_shift, "train_seed": args.train_seed,
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
         "evaluations": [e for e in EVALUATIONS if e in wanted],

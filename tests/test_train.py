@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from vlarmor import train as train_module
+from vlarmor.cli import main
 from vlarmor.demos import collect
 from vlarmor.envs.tabletop import TabletopVecEnv
 from vlarmor.errors import VlarmorError
@@ -276,3 +277,25 @@ def test_early_share_draws_that_share_of_each_batch_from_the_first_frames(demos,
     assert not all(all(batch) for batch in seen)
     with pytest.raises(VlarmorError, match="--early-share must lie in"):
         train(TrainConfig(out=str(tmp_path / "bad"), early_share=1.5, **cfg))
+
+
+def test_shift_moves_the_frame_by_at_most_that_many_pixels_and_zero_keeps_it_in_place():
+    images = torch.zeros(64, 3, 16, 16)
+    images[:, :, 8, 8] = 1.0  # one bright pixel; the jitter changes values, not positions
+    gen = torch.Generator().manual_seed(0)
+
+    def brightest(shift: int) -> set[tuple[int, int]]:
+        out = train_module.augment(images, shift, gen).sum(1).flatten(1).argmax(1)
+        return {(int(i) // 16, int(i) % 16) for i in out}
+
+    assert brightest(0) == {(8, 8)}
+    moved = brightest(2)
+    assert len(moved) > 1
+    assert all(abs(r - 8) <= 2 and abs(c - 8) <= 2 for r, c in moved)
+
+
+def test_the_command_line_shift_reaches_the_training(demos, tmp_path):
+    out = tmp_path / "noshift"
+    assert main(["train", "--policy", "tiny-ar", "--data", demos, "--out", str(out),
+                 "--steps", "1", "--batch-size", "4", "--shift", "0"]) == 0
+    assert json.loads((out / "train_config.json").read_text())["train_config"]["shift"] == 0
