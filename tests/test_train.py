@@ -299,3 +299,5 @@ def test_the_command_line_shift_reaches_the_training(demos, tmp_path):
     assert main(["train", "--policy", "tiny-ar", "--data", demos, "--out", str(out),
                  "--steps", "1", "--batch-size", "4", "--shift", "0"]) == 0
     assert json.loads((out / "train_config.json").read_text())["train_config"]["shift"] == 0
+    with pytest.raises(VlarmorError, match="--shift must be at least 0 pixels"):
+        train(TrainConfig("tiny-ar", [demos], str(tmp_path / "bad"), steps=1, shift=-1))

@@ -279,6 +279,8 @@ def train(cfg: TrainConfig) -> Path:
     _check_same_init(out / "train_state.safetensors", init_sha256, cfg.init)
     if cfg.chunk is not None and cfg.chunk < 1:
         raise VlarmorError(f"--chunk must be at least 1 (got {cfg.chunk})")
+    if cfg.shift < 0:
+        raise VlarmorError(f"--shift must be at least 0 pixels (got {cfg.shift})")
     other_kind = start is not None and start.cfg.kind != kind
     if other_kind or (start is not None and cfg.chunk not in (None, start.cfg.chunk)):
         source = f"tiny-{start.cfg.kind} (chunk {start.cfg.chunk})"
