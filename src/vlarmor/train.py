@@ -270,6 +270,8 @@ def train(cfg: TrainConfig) -> Path:
     if not 0.0 <= cfg.early_share <= 1.0 or cfg.early_frames < 1:
         raise VlarmorError(f"--early-share must lie in [0, 1] and --early-frames be at least 1 "
                            f"(got {cfg.early_share:g}, {cfg.early_frames})")
+    if cfg.shift < 0:
+        raise VlarmorError(f"--shift must be at least 0 pixels (got {cfg.shift})")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     start, start_meta = load_checkpoint(Path(cfg.init)) if cfg.init else (None, {})
@@ -279,8 +281,6 @@ def train(cfg: TrainConfig) -> Path:
     _check_same_init(out / "train_state.safetensors", init_sha256, cfg.init)
     if cfg.chunk is not None and cfg.chunk < 1:
         raise VlarmorError(f"--chunk must be at least 1 (got {cfg.chunk})")
-    if cfg.shift < 0:
-        raise VlarmorError(f"--shift must be at least 0 pixels (got {cfg.shift})")
     other_kind = start is not None and start.cfg.kind != kind
     if other_kind or (start is not None and cfg.chunk not in (None, start.cfg.chunk)):
         source = f"tiny-{start.cfg.kind} (chunk {start.cfg.chunk})"
