@@ -4,11 +4,12 @@ and, after SARF, FR under an AGSD patch re-optimised against the defended policy
 and clean. Not named libero.py: that name would hide the libero package.
 
 Stages, each resumable from its output under ``--workdir`` (a killed run started again
-with the same command loses nothing): the expert's demonstrations (one file per task, the
-tasks side by side in up to ``--workers`` processes), ``vlarmor train``, the clean
-evaluation, the AGSD attack, its evaluation, ``vlarmor defend --method sarf``, the adaptive
-attack, and the defended policy's two evaluations. Every evaluation runs the protocol's step
-limit, ``--episodes-per-task`` trials per task from the official initial states, seed 0.
+with the same command loses nothing): the expert's demonstrations (one file per task and
+``--demo-seeds`` seed, side by side in up to ``--workers`` processes), ``vlarmor train``,
+the clean evaluation, the AGSD attack, its evaluation, ``vlarmor defend --method sarf``,
+the adaptive attack, and the defended policy's two evaluations. Every evaluation runs the
+protocol's step limit, ``--episodes-per-task`` trials per task from the official initial
+states, seed 0.
 Writes ``benchmarks/results/libero_policy.json`` after each evaluation (``complete`` false
 until the last); ``--record`` names another file, so that a trial run with other arguments
 leaves the recorded one as it is. ``--evaluations`` runs some of the four evaluations
@@ -16,6 +17,7 @@ leaves the recorded one as it is. ``--evaluations`` runs some of the four evalua
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
                                        [--record NAME] [--evaluations sarf_clean]
+                                       [--demo-seeds 0,1]
 """
 
 from __future__ import annotations
@@ -54,12 +56,16 @@ def timed(name: str, fn, *args):
 
 
 def demonstrations(args, work: Path) -> list[str]:
-    paths = {t: work / f"demos_task{t}.hdf5" for t in args.task_ids}
-    missing = [t for t, path in paths.items() if not path.is_file()]
-    # One process per task, up to --workers: each task's file depends only on its own
-    # arguments (its noise generator starts from seed 0), so running them side by side
-    # writes the same files as one after another.
-    jobs = [(args.suite, args.demos_per_task, paths[t], [t], args.noise, 0) for t in missing]
+    # Seed 0's files keep the name they had before --demo-seeds, so its demonstrations
+    # are reused; another seed draws other noise from the same initial states.
+    paths = {(t, s): work / (f"demos_task{t}.hdf5" if s == 0 else f"demos_task{t}_seed{s}.hdf5")
+             for s in args.demo_seed_ids for t in args.task_ids}
+    missing = [key for key, path in paths.items() if not path.is_file()]
+    # One process per file, up to --workers: each file depends only on its own arguments
+    # (its noise generator starts from its seed), so running them side by side writes the
+    # same files as one after another.
+    jobs = [(args.suite, args.demos_per_task, paths[t, s], [t], args.noise, s)
+            for t, s in missing]
     if jobs:
         processes = min(max(args.workers, 1), len(jobs))
         with multiprocessing.get_context("spawn").Pool(
@@ -67,7 +73,7 @@ def demonstrations(args, work: Path) -> list[str]:
                 initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
             for summary in pool.starmap(collect_libero, jobs):
                 print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
-    return [str(paths[t]) for t in args.task_ids]
+    return [str(path) for path in paths.values()]
 
 
 def render_threads(threads: int) -> None:
@@ -126,6 +132,8 @@ def main() -> None:
     parser.add_argument("--tasks", default="0,3",
                         help="the expert succeeds on every episode of these (libero.json)")
     parser.add_argument("--demos-per-task", type=int, default=50)
+    parser.add_argument("--demo-seeds", default="0",
+                        help="one set of demonstrations per seed (the expert's noise draws)")
     parser.add_argument("--noise", type=float, default=0.05,
                         help="std of the expert's executed-translation noise")
     parser.add_argument("--train-steps", type=int, default=2900)
@@ -146,11 +154,13 @@ def main() -> None:
         parser.error(f"--evaluations: {', '.join(sorted(wanted - set(EVALUATIONS)))} "
                      f"unknown; choose from {', '.join(EVALUATIONS)}")
     args.task_ids = [int(t) for t in args.tasks.split(",")]
+    args.demo_seed_ids = [int(s) for s in args.demo_seeds.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
     work.mkdir(parents=True, exist_ok=True)
 
     details = {
         "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
+        "demo_seeds": args.demo_seed_ids,
         "expert_noise": args.noise, "train_steps": args.train_steps,
         "train_shift": args.train_shift, "train_seed": args.train_seed,
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
