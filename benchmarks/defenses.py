@@ -106,11 +106,13 @@ def step_seconds(suite: str) -> dict[str, float]:
     patches. Nothing is written."""
     data = [str(ATTACKS / "patches" / suite / "demos.hdf5")]
     calls = {}
+    frames = None
     for method in ("af", "sarf"):
         student = load_policy("tiny-ar", suite)
         cfg = DefenseConfig(method, "tiny-ar", data, "", suite=suite)
-        defense = Defense(cfg, student.frozen_twin(), student,
-                          Frames(data, student, cfg.val_fraction))
+        if frames is None:  # both students are the same policy: one load serves both
+            frames = Frames(data, student, cfg.val_fraction)
+        defense = Defense(cfg, student.frozen_twin(), student, frames)
         calls[method] = (lambda round_, gen=defense.gen: gen.manual_seed(round_),
                          defense.train_step)
     return in_turns(calls)

@@ -23,6 +23,7 @@ leaves the recorded one as it is. ``--evaluations`` runs some of the four evalua
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
 import sys
@@ -42,17 +43,31 @@ from vlarmor.policies import load_policy  # noqa: E402
 from vlarmor.train import TrainConfig, train  # noqa: E402
 
 MINUTES: dict[str, float] = {}  # this run's share of each stage (less, when it resumed)
+ALL_RUNS: dict[str, float] = {}  # each stage's minutes summed over this workdir's runs
 
 
 EVALUATIONS = ("clean", "agsd", "sarf_agsd_adaptive", "sarf_clean")
 
 
-def timed(name: str, fn, *args):
+def timed(work: Path, name: str, fn, *args):
+    """Run a stage; add its minutes to ``work/minutes.json``, also when it stops on an
+    exception, so that a resumed stage's record still says what the stage cost. A run killed
+    outright (SIGKILL, SIGTERM) adds nothing; files linked in from another workdir bring no
+    minutes with them."""
     t0 = time.time()
     print(f"[libero_policy] {name}", file=sys.stderr, flush=True)
-    out = fn(*args)
-    MINUTES[name] = round((time.time() - t0) / 60, 2)
-    return out
+    try:
+        return fn(*args)
+    finally:
+        minutes = (time.time() - t0) / 60
+        MINUTES[name] = round(minutes, 2)
+        ALL_RUNS[name] = round(ALL_RUNS.get(name, 0.0) + minutes, 2)
+        (work / "minutes.json").write_text(json.dumps(ALL_RUNS, indent=1) + "\n")
+
+
+def summed_minutes(work: Path) -> dict[str, float]:
+    path = work / "minutes.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def demonstrations(args, work: Path) -> list[str]:
@@ -104,7 +119,7 @@ def evaluation(args, work: Path, name: str, policy: str, patch: Path | None) -> 
         loaded = RemotePolicy(connect(None, args.workers), policy, args.suite)
     else:
         loaded = load_policy(policy, args.suite)
-    r = timed(f"eval_{name}", evaluate, cfg, loaded, work / f"eval_{name}", False, texture)
+    r = timed(work, f"eval_{name}", evaluate, cfg, loaded, work / f"eval_{name}", False, texture)
     if args.workers:
         loaded.close()
     return r
@@ -157,6 +172,7 @@ def main() -> None:
     args.demo_seed_ids = [int(s) for s in args.demo_seeds.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
     work.mkdir(parents=True, exist_ok=True)
+    ALL_RUNS.update(summed_minutes(work))
 
     details = {
         "suite": args.suite, "tasks": args.task_ids, "demos_per_task": args.demos_per_task,
@@ -166,7 +182,8 @@ def main() -> None:
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
         "evaluations": [e for e in EVALUATIONS if e in wanted],
-        "minutes_this_run": MINUTES, "workdir": str(work), "results": {},
+        "minutes_this_run": MINUTES, "minutes_all_runs": ALL_RUNS, "workdir": str(work),
+        "results": {},
     }
     results = details["results"]
 
@@ -182,19 +199,19 @@ def main() -> None:
             metrics[f"fr_{key}"] = results[key]["fr_mean"]
         record(args.record, metrics, details)
 
-    demos = timed("demonstrations", demonstrations, args, work)
-    original = timed("train", train_policy, args, work, demos)
+    demos = timed(work, "demonstrations", demonstrations, args, work)
+    original = timed(work, "train", train_policy, args, work, demos)
     if "clean" in wanted:
         results["clean"] = evaluation(args, work, "clean", original, None)
         write()
     if "agsd" in wanted:
-        patch = timed("attack_original", agsd, args, work, "original", original, demos)
+        patch = timed(work, "attack_original", agsd, args, work, "original", original, demos)
         results["agsd"] = evaluation(args, work, "agsd", original, patch)
         write()
     if wanted & {"sarf_agsd_adaptive", "sarf_clean"}:
-        defended = timed("defend", sarf, args, work, original, demos)
+        defended = timed(work, "defend", sarf, args, work, original, demos)
     if "sarf_agsd_adaptive" in wanted:
-        adaptive_patch = timed("attack_sarf", agsd, args, work, "sarf", defended, demos)
+        adaptive_patch = timed(work, "attack_sarf", agsd, args, work, "sarf", defended, demos)
         results["sarf_agsd_adaptive"] = evaluation(args, work, "sarf_agsd_adaptive", defended,
                                                    adaptive_patch)
         write()
