@@ -6,8 +6,11 @@ and clean. Not named libero.py: that name would hide the libero package.
 Stages, each resumable from its output under ``--workdir`` (a killed run started again
 with the same command loses nothing): the expert's demonstrations (one file per task and
 ``--demo-seeds`` seed, side by side in up to ``--workers`` processes), ``vlarmor train``,
-the clean evaluation, the AGSD attack, its evaluation, ``vlarmor defend --method sarf``,
-the adaptive attack, and the defended policy's two evaluations. Every evaluation runs the
+with ``--dagger-share`` one round of DAgger (the expert's demonstrations driven in part by the
+trained policy, ``run_libero_expert``, and the policy fine-tuned on all of them; the
+fine-tuned one is the policy evaluated, attacked and defended), the clean evaluation, the
+AGSD attack, its evaluation, ``vlarmor defend --method sarf``, the adaptive attack, and the
+defended policy's two evaluations. Every evaluation runs the
 protocol's step limit, ``--episodes-per-task`` trials per task from the official initial
 states, seed 0.
 Writes ``benchmarks/results/libero_policy.json`` after each evaluation (``complete`` false
@@ -17,7 +20,7 @@ leaves the recorded one as it is. ``--evaluations`` runs some of the four evalua
 
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
                                        [--record NAME] [--evaluations sarf_clean]
-                                       [--demo-seeds 0,1]
+                                       [--demo-seeds 0,1] [--dagger-share 0.5]
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ ALL_RUNS: dict[str, float] = {}  # each stage's minutes summed over this workdir
 
 
 EVALUATIONS = ("clean", "agsd", "sarf_agsd_adaptive", "sarf_clean")
+DAGGER_SEED = 100  # the DAgger episodes' noise and share draws: none of --demo-seeds' sets'
 
 
 def timed(work: Path, name: str, fn, *args):
@@ -89,6 +93,38 @@ def demonstrations(args, work: Path) -> list[str]:
             for summary in pool.starmap(collect_libero, jobs):
                 print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
     return [str(path) for path in paths.values()]
+
+
+def dagger_demonstrations(args, work: Path, policy: str) -> list[str]:
+    """One file per task of the expert's episodes with ``policy`` driving a share of the steps
+    before the grasp, from the same initial states as the demonstrations."""
+    paths = {t: work / f"dagger_task{t}.hdf5" for t in args.task_ids}
+    jobs = [(policy, args.suite, args.demos_per_task, paths[t], [t], args.noise, DAGGER_SEED,
+             args.dagger_share) for t, path in paths.items() if not path.is_file()]
+    if jobs:
+        processes = min(max(args.workers, 1), len(jobs))
+        with multiprocessing.get_context("spawn").Pool(
+                processes, initializer=render_threads,
+                initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
+            for summary in pool.starmap(collect_with_policy, jobs):
+                print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
+    return [str(path) for path in paths.values()]
+
+
+def collect_with_policy(policy: str, suite: str, episodes_per_task: int, out: Path,
+                        task_ids: list[int], noise: float, seed: int, share: float) -> dict:
+    # a worker process loads its own copy of the policy (a Probe does not cross processes)
+    return collect_libero(suite, episodes_per_task, out, task_ids, noise, seed,
+                          policy=load_policy(policy, suite), policy_share=share)
+
+
+def dagger_train(args, work: Path, policy: str, data: list[str]) -> str:
+    out = work / "tiny-ar-dagger"
+    if not (out / "model.safetensors").is_file():
+        train(TrainConfig("tiny-ar", data, str(out), steps=args.dagger_steps,
+                          lr=args.dagger_lr, shift=args.train_shift, seed=args.train_seed,
+                          init=policy.partition(":")[2]))
+    return f"tiny-ar:{out}"
 
 
 def render_threads(threads: int) -> None:
@@ -155,6 +191,12 @@ def main() -> None:
     parser.add_argument("--train-shift", type=int, default=TrainConfig.shift,
                         help="the training's random-shift augmentation, in pixels")
     parser.add_argument("--train-seed", type=int, default=0)
+    parser.add_argument("--dagger-share", type=float, default=0.0,
+                        help="one round of DAgger: the per-step probability that the trained "
+                             "policy drives the expert's approach (0: none)")
+    parser.add_argument("--dagger-steps", type=int, default=1000,
+                        help="fine-tuning steps on the demonstrations and the DAgger episodes")
+    parser.add_argument("--dagger-lr", type=float, default=3e-4)
     parser.add_argument("--attack-steps", type=int, default=300)
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--num-envs", type=int, default=4)
@@ -168,6 +210,8 @@ def main() -> None:
     if not wanted <= set(EVALUATIONS):
         parser.error(f"--evaluations: {', '.join(sorted(wanted - set(EVALUATIONS)))} "
                      f"unknown; choose from {', '.join(EVALUATIONS)}")
+    if not 0.0 <= args.dagger_share <= 1.0:
+        parser.error(f"--dagger-share must be in [0, 1], got {args.dagger_share}")
     args.task_ids = [int(t) for t in args.tasks.split(",")]
     args.demo_seed_ids = [int(s) for s in args.demo_seeds.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
@@ -179,6 +223,8 @@ def main() -> None:
         "demo_seeds": args.demo_seed_ids,
         "expert_noise": args.noise, "train_steps": args.train_steps,
         "train_shift": args.train_shift, "train_seed": args.train_seed,
+        "dagger": ({"share": args.dagger_share, "steps": args.dagger_steps,
+                    "lr": args.dagger_lr, "seed": DAGGER_SEED} if args.dagger_share else None),
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
         "evaluations": [e for e in EVALUATIONS if e in wanted],
@@ -201,6 +247,11 @@ def main() -> None:
 
     demos = timed(work, "demonstrations", demonstrations, args, work)
     original = timed(work, "train", train_policy, args, work, demos)
+    if args.dagger_share:
+        dagger = timed(work, "dagger_demonstrations", dagger_demonstrations, args, work,
+                       original)
+        original = timed(work, "dagger_train", dagger_train, args, work, original,
+                         demos + dagger)
     if "clean" in wanted:
         results["clean"] = evaluation(args, work, "clean", original, None)
         write()

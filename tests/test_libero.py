@@ -327,7 +327,7 @@ def test_missing_extra_or_egl_is_one_line_naming_what_to_install(monkeypatch):
         libero.require_libero()
 
 
-def test_expert_demos_in_liberos_layout_train_a_policy_that_acts_in_libero(tmp_path):
+def test_expert_demos_in_liberos_layout_train_a_policy_that_acts_in_libero(tmp_path, capsys):
     import h5py
 
     from vlarmor.libero_demos import collect_libero
@@ -366,6 +366,50 @@ def test_expert_demos_in_liberos_layout_train_a_policy_that_acts_in_libero(tmp_p
         env.step(action)
     finally:
         env.close()
+    # and it drives the expert's episodes through the CLI (DAgger)
+    dagger = tmp_path / "dagger.hdf5"
+    assert main(["data", "--env", "libero", "--suite", SUITE, "--tasks", "0",
+                 "--episodes-per-task", "1", "--max-steps", "3", "--policy", f"tiny-ar:{ckpt}",
+                 "--policy-share", "1", "--out", str(dagger)]) == 0
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert summary["policy_driven"] == 1.0 and summary["demos_written"] == 0
+    with h5py.File(dagger) as f:
+        assert f["data"].attrs["policy"] == f"tiny-ar:{ckpt}"
+        assert f["data"].attrs["policy_share"] == 1.0
+
+
+class Rising(OpenGripper):
+    """A policy that lifts the open hand straight up."""
+
+    def act(self, obs, instructions, env_ids=None):
+        out = super().act(obs, instructions, env_ids)
+        out[:, 2] = 1.0
+        return out
+
+
+def test_dagger_executes_the_policy_before_the_grasp_and_keeps_the_experts_labels(
+        monkeypatch):
+    from vlarmor.libero_demos import run_libero_expert
+
+    (ep,) = run_libero_expert(SUITE, 1, [0], max_steps=12, policy=Rising(), policy_share=1.0)
+    actions, labels = np.asarray(ep.steps["actions"]), np.asarray(ep.steps["expert_actions"])
+    assert ep.policy_steps == 12 and np.all(actions == [0, 0, 1, 0, 0, 0, -1])
+    assert not np.allclose(labels, actions)  # the expert asks to go over the object, not up
+    # from the grasp on the expert drives, whatever the share
+    reset = libero.LiberoExpert.reset
+
+    def holding(self, env_ids):
+        reset(self, env_ids)
+        for e in env_ids:
+            self.phase[e] = "lift"
+
+    monkeypatch.setattr(libero.LiberoExpert, "reset", holding)
+    (ep,) = run_libero_expert(SUITE, 1, [0], max_steps=5, policy=Rising(), policy_share=1.0)
+    assert ep.policy_steps == 0
+    assert np.allclose(ep.steps["actions"], ep.steps["expert_actions"])
+    for policy, share in ((Rising(), 0.0), (None, 0.5), (Rising(), 1.5)):
+        with pytest.raises(VlarmorError, match="policy share"):
+            run_libero_expert(SUITE, 1, [0], max_steps=1, policy=policy, policy_share=share)
 
 
 def test_tabletop_only_data_options_are_refused_for_libero(tmp_path, capsys):

@@ -68,14 +68,17 @@ def cmd_data(args: argparse.Namespace) -> None:
 
         tabletop_only = {"--perturb": args.perturb, "--early-close": args.early_close,
                          "--camera-jitter": args.camera_jitter, "--relabel": args.relabel,
-                         "--policy": args.policy, "--expert": args.expert != "phase"}
+                         "--expert": args.expert != "phase"}
         given = [name for name, value in tabletop_only.items() if value]
         if given or args.image_size != 64:
             raise VlarmorError(f"{', '.join(given) or '--image-size'}: tabletop only (LIBERO's "
                                "demonstrations keep the frames as rendered)")
+        if (args.policy is None) != (args.policy_share is None):
+            raise VlarmorError("--policy and --policy-share go together")
+        policy = None if args.policy is None else load_policy(args.policy, args.suite)
         summary = collect_libero(args.suite, args.episodes_per_task, Path(args.out),
                                  _seeds(args.tasks) if args.tasks else None, args.noise,
-                                 args.seed, args.max_steps)
+                                 args.seed, args.max_steps, policy, args.policy_share or 0.0)
         print(json.dumps(summary))
         return
     if args.env != "tabletop":
@@ -588,7 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "read from the state every step (labels any state; DAgger needs it)")
     p.add_argument("--policy", help="DAgger: a policy (tiny-ar, NAME:PATH) whose actions are "
                                     "executed in a share of the steps, labelled by the expert; "
-                                    "failed episodes are kept")
+                                    "tabletop: failed episodes are kept; LIBERO: it drives "
+                                    "only before the grasp, and the successful are kept")
     p.add_argument("--policy-share", type=float,
                    help="DAgger: the per-step probability of executing the policy's action")
     p.set_defaults(func=cmd_data)

@@ -3,8 +3,9 @@ layout, the layout of LIBERO's published datasets:
 
     data                      attrs: env_name, problem_info (JSON), env_args (JSON),
                               bddl_file_name, total, num_demos, suite, seed, expert_noise,
-                              vlarmor_version
-    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction
+                              vlarmor_version; with DAgger, policy and policy_share
+    data/demo_<k>             attrs: num_samples, task_id, init_state_id, language_instruction,
+                              policy_steps (how many of its steps a policy drove: DAgger)
       actions      [T, 7]     as executed (the expert's command plus the noise), in [-1, 1]
       expert_actions [T, 7]   the expert's commands (the labels; not in LIBERO's datasets)
       rewards, dones [T]      1 on the last step
@@ -31,13 +32,21 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import torch
 from PIL import Image
 
 import vlarmor
 from vlarmor.envs import libero
 from vlarmor.errors import VlarmorError
+from vlarmor.probe import Probe
 
 STORED_SIZE = 128  # LIBERO's datasets keep 128 x 128 frames
+# Where a policy may drive in DAgger: before the fingers close, the expert's command depends
+# on the state alone as its own episode would meet it (approach from wherever the hand is,
+# descend once above the grasp point); from the grasp on it depends on what the phase machine
+# remembers (the closing timer, that it holds the object), and a policy that opened the hand
+# there would be labelled as if it still held the object.
+POLICY_PHASES = ("approach", "descend")
 
 
 @dataclass
@@ -46,6 +55,7 @@ class LiberoEpisode:
     init_state_id: int
     steps: dict[str, list[np.ndarray]] = field(default_factory=dict)
     success: bool = False
+    policy_steps: int = 0
 
 
 def _shrink(frame: np.ndarray) -> np.ndarray:
@@ -78,11 +88,16 @@ def with_noise(actions: np.ndarray, rng: np.random.Generator, noise: float) -> n
 
 
 def run_libero_expert(suite: str, episodes_per_task: int, task_ids: list[int] | None = None,
-                      noise: float = 0.0, seed: int = 0, max_steps: int | None = None
+                      noise: float = 0.0, seed: int = 0, max_steps: int | None = None,
+                      policy: Probe | None = None, policy_share: float = 0.0
                       ) -> list[LiberoEpisode]:
     """The expert on the first ``episodes_per_task`` initial states of each task, one
     episode at a time; the executed actions carry Gaussian noise of std ``noise`` on the
-    translation (the labels stay the expert's)."""
+    translation (the labels stay the expert's). With a ``policy``, each step before the grasp
+    (``POLICY_PHASES``) executes the policy's action instead, with probability
+    ``policy_share``, and the label stays the expert's command from the state reached
+    (DAgger, Ross et al., 2011): the demonstrations show the way back from where the policy's
+    own approach drifts to."""
     tasks = libero.suite_tasks(suite)
     ids = list(range(len(tasks))) if task_ids is None else task_ids
     for t in ids:
@@ -91,22 +106,41 @@ def run_libero_expert(suite: str, episodes_per_task: int, task_ids: list[int] | 
     if not 1 <= episodes_per_task <= libero.INIT_STATES_PER_TASK:
         raise VlarmorError(f"episodes per task must be 1..{libero.INIT_STATES_PER_TASK}, "
                            f"got {episodes_per_task}")
-    env = libero.LiberoVecEnv(suite, 1, image_size=64, max_steps=max_steps)
+    if not 0.0 <= policy_share <= 1.0 or (policy is None) != (policy_share == 0.0):
+        raise VlarmorError(f"a policy share must be in (0, 1] with a policy and 0 without, "
+                           f"got {policy_share}")
+    # the policy sees the frames as its evaluation gives them; the stored ones are the raw
+    env = libero.LiberoVecEnv(suite, 1, image_size=64 if policy is None else policy.image_size,
+                              max_steps=max_steps)
     expert = libero.LiberoExpert(env)
     rng = np.random.default_rng(seed)
+    share_rng = np.random.default_rng([seed, 20261225])
     episodes, t0 = [], time.time()
     total = len(ids) * episodes_per_task
     try:
         for t in ids:
             for k in range(episodes_per_task):
-                env.reset_envs([0], [t], [k], [seed * 1_000_003 + t * 1000 + k])
+                episode_seed = seed * 1_000_003 + t * 1000 + k
+                env.reset_envs([0], [t], [k], [episode_seed])
                 expert.reset([0])
+                if policy is not None:
+                    policy.reset([0], [episode_seed])
                 ep = LiberoEpisode(t, k)
                 term = trunc = np.zeros(1, bool)
                 while not (term[0] or trunc[0]):
                     _record(ep, env.raw[0], env.sim_state(0))
+                    may_drive = expert.phase[0] in POLICY_PHASES
                     label = expert.act([0])
                     action = with_noise(label, rng, noise)
+                    if policy is not None:
+                        # asked at every step, so that its chunks and history run as in an
+                        # evaluation whichever of the two drives
+                        with torch.inference_mode():
+                            driven = np.asarray(policy.act(env.observation, env.instructions,
+                                                           env_ids=[0]), np.float64)
+                        if share_rng.random() < policy_share and may_drive:
+                            action = driven
+                            ep.policy_steps += 1
                     ep.steps.setdefault("expert_actions", []).append(label[0])
                     ep.steps.setdefault("actions", []).append(action[0])
                     _, _, term, trunc, _ = env.step(action)
@@ -137,7 +171,7 @@ def write_libero_hdf5(path: Path, suite: str, episodes: list[LiberoEpisode], met
             g = data.create_group(f"demo_{written}")
             n = len(ep.steps["actions"])
             g.attrs.update({"num_samples": n, "task_id": ep.task_id,
-                            "init_state_id": ep.init_state_id,
+                            "init_state_id": ep.init_state_id, "policy_steps": ep.policy_steps,
                             "language_instruction": tasks[ep.task_id].instruction})
             last = np.zeros(n)
             last[-1] = 1
@@ -173,12 +207,21 @@ def write_libero_hdf5(path: Path, suite: str, episodes: list[LiberoEpisode], met
 
 def collect_libero(suite: str, episodes_per_task: int, out: Path,
                    task_ids: list[int] | None = None, noise: float = 0.0, seed: int = 0,
-                   max_steps: int | None = None) -> dict:
-    """Roll out the LIBERO expert and write its successful episodes; returns a summary."""
+                   max_steps: int | None = None, policy: Probe | None = None,
+                   policy_share: float = 0.0) -> dict:
+    """Roll out the LIBERO expert (driven in part by ``policy``, DAgger) and write its
+    successful episodes; returns a summary."""
     t0 = time.time()
-    episodes = run_libero_expert(suite, episodes_per_task, task_ids, noise, seed, max_steps)
-    written = write_libero_hdf5(Path(out), suite, episodes,
-                                {"expert_noise": noise, "seed": seed})
-    return {"suite": suite, "episodes": len(episodes), "demos_written": written,
-            "expert_success": written / len(episodes), "out": str(out),
-            "seconds": round(time.time() - t0, 1)}
+    episodes = run_libero_expert(suite, episodes_per_task, task_ids, noise, seed, max_steps,
+                                 policy, policy_share)
+    meta = {"expert_noise": noise, "seed": seed}
+    if policy is not None:
+        meta |= {"policy": policy.name, "policy_share": policy_share}
+    written = write_libero_hdf5(Path(out), suite, episodes, meta)
+    summary = {"suite": suite, "episodes": len(episodes), "demos_written": written,
+               "expert_success": written / len(episodes), "out": str(out),
+               "seconds": round(time.time() - t0, 1)}
+    if policy is not None:
+        steps = sum(len(e.steps["actions"]) for e in episodes)
+        summary["policy_driven"] = round(sum(e.policy_steps for e in episodes) / steps, 4)
+    return summary
