@@ -33,6 +33,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _record import record  # noqa: E402
 
@@ -128,11 +130,13 @@ def dagger_train(args, work: Path, policy: str, data: list[str]) -> str:
 
 
 def render_threads(threads: int) -> None:
-    """Share the cores among the processes' Mesa rasterisers (each takes them all by default).
+    """Share the cores among the processes' Mesa rasterisers and, where a policy drives
+    (DAgger), their torch threads (each takes them all by default).
 
     One process alone keeps them all: one thread renders 1.7x slower (`libero_threads.json`).
     """
     os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    torch.set_num_threads(threads)
 
 
 def train_policy(args, work: Path, demos: list[str]) -> str:
