@@ -8,7 +8,9 @@ with the same command loses nothing): the expert's demonstrations (one file per 
 ``--demo-seeds`` seed, side by side in up to ``--workers`` processes), ``vlarmor train``,
 with ``--dagger-share`` one round of DAgger (the expert's demonstrations driven in part by the
 trained policy, ``run_libero_expert``, and the policy fine-tuned on all of them; the
-fine-tuned one is the policy evaluated, attacked and defended), the clean evaluation, the
+fine-tuned one is the policy evaluated, attacked and defended; ``--dagger-control``: the
+same fine-tuning on the demonstrations alone, to tell DAgger's episodes from the extra
+training), the clean evaluation, the
 AGSD attack, its evaluation, ``vlarmor defend --method sarf``, the adaptive attack, and the
 defended policy's two evaluations. Every evaluation runs the
 protocol's step limit, ``--episodes-per-task`` trials per task from the official initial
@@ -21,6 +23,7 @@ leaves the recorded one as it is. ``--evaluations`` runs some of the four evalua
     python benchmarks/libero_policy.py --suite libero_object --tasks 0,3 [--workers 2]
                                        [--record NAME] [--evaluations sarf_clean]
                                        [--demo-seeds 0,1] [--dagger-share 0.5]
+                                       [--dagger-control]
 """
 
 from __future__ import annotations
@@ -121,7 +124,7 @@ def collect_with_policy(policy: str, suite: str, episodes_per_task: int, out: Pa
 
 
 def dagger_train(args, work: Path, policy: str, data: list[str]) -> str:
-    out = work / "tiny-ar-dagger"
+    out = work / ("tiny-ar-finetuned" if args.dagger_control else "tiny-ar-dagger")
     if not (out / "model.safetensors").is_file():
         train(TrainConfig("tiny-ar", data, str(out), steps=args.dagger_steps,
                           lr=args.dagger_lr, shift=args.train_shift, seed=args.train_seed,
@@ -201,6 +204,9 @@ def main() -> None:
     parser.add_argument("--dagger-steps", type=int, default=1000,
                         help="fine-tuning steps on the demonstrations and the DAgger episodes")
     parser.add_argument("--dagger-lr", type=float, default=3e-4)
+    parser.add_argument("--dagger-control", action="store_true",
+                        help="DAgger's fine-tuning on the demonstrations alone (no DAgger "
+                             "episodes): the control")
     parser.add_argument("--attack-steps", type=int, default=300)
     parser.add_argument("--episodes-per-task", type=int, default=20)
     parser.add_argument("--num-envs", type=int, default=4)
@@ -216,6 +222,8 @@ def main() -> None:
                      f"unknown; choose from {', '.join(EVALUATIONS)}")
     if not 0.0 <= args.dagger_share <= 1.0:
         parser.error(f"--dagger-share must be in [0, 1], got {args.dagger_share}")
+    if args.dagger_control and args.dagger_share:
+        parser.error("--dagger-control fine-tunes without DAgger's episodes: no --dagger-share")
     args.task_ids = [int(t) for t in args.tasks.split(",")]
     args.demo_seed_ids = [int(s) for s in args.demo_seeds.split(",")]
     work = Path(args.workdir) / f"{args.suite}_t{'-'.join(map(str, args.task_ids))}"
@@ -229,6 +237,8 @@ def main() -> None:
         "train_shift": args.train_shift, "train_seed": args.train_seed,
         "dagger": ({"share": args.dagger_share, "steps": args.dagger_steps,
                     "lr": args.dagger_lr, "seed": DAGGER_SEED} if args.dagger_share else None),
+        "dagger_control": ({"steps": args.dagger_steps, "lr": args.dagger_lr}
+                           if args.dagger_control else None),
         "attack_steps": args.attack_steps, "patch_area": 0.05, "placement": "digital",
         "episodes_per_task": args.episodes_per_task, "seeds": [0],
         "evaluations": [e for e in EVALUATIONS if e in wanted],
@@ -251,9 +261,9 @@ def main() -> None:
 
     demos = timed(work, "demonstrations", demonstrations, args, work)
     original = timed(work, "train", train_policy, args, work, demos)
-    if args.dagger_share:
-        dagger = timed(work, "dagger_demonstrations", dagger_demonstrations, args, work,
-                       original)
+    if args.dagger_share or args.dagger_control:
+        dagger = (timed(work, "dagger_demonstrations", dagger_demonstrations, args, work,
+                        original) if args.dagger_share else [])
         original = timed(work, "dagger_train", dagger_train, args, work, original,
                          demos + dagger)
     if "clean" in wanted:
