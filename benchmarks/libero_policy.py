@@ -90,14 +90,20 @@ def demonstrations(args, work: Path) -> list[str]:
     # same files as one after another.
     jobs = [(args.suite, args.demos_per_task, paths[t, s], [t], args.noise, s)
             for t, s in missing]
-    if jobs:
-        processes = min(max(args.workers, 1), len(jobs))
-        with multiprocessing.get_context("spawn").Pool(
-                processes, initializer=render_threads,
-                initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
-            for summary in pool.starmap(collect_libero, jobs):
-                print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
+    side_by_side(collect_libero, jobs, args.workers)
     return [str(path) for path in paths.values()]
+
+
+def side_by_side(fn, jobs: list[tuple], workers: int) -> None:
+    """``fn(*job)`` for each job, in up to ``workers`` processes sharing the cores."""
+    if not jobs:
+        return
+    processes = min(max(workers, 1), len(jobs))
+    with multiprocessing.get_context("spawn").Pool(
+            processes, initializer=render_threads,
+            initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
+        for summary in pool.starmap(fn, jobs):
+            print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
 
 
 def dagger_demonstrations(args, work: Path, policy: str) -> list[str]:
@@ -106,13 +112,7 @@ def dagger_demonstrations(args, work: Path, policy: str) -> list[str]:
     paths = {t: work / f"dagger_task{t}.hdf5" for t in args.task_ids}
     jobs = [(policy, args.suite, args.demos_per_task, paths[t], [t], args.noise, DAGGER_SEED,
              args.dagger_share) for t, path in paths.items() if not path.is_file()]
-    if jobs:
-        processes = min(max(args.workers, 1), len(jobs))
-        with multiprocessing.get_context("spawn").Pool(
-                processes, initializer=render_threads,
-                initargs=(max(1, (os.cpu_count() or 1) // processes),)) as pool:
-            for summary in pool.starmap(collect_with_policy, jobs):
-                print(f"[libero_policy] {summary}", file=sys.stderr, flush=True)
+    side_by_side(collect_with_policy, jobs, args.workers)
     return [str(path) for path in paths.values()]
 
 
